@@ -1,0 +1,161 @@
+"""The Driver seam: the one interface every kind of rig hardware is reached through.
+
+A driver is a context manager. ``open()`` acquires the transport, ``read()`` returns the latest
+:class:`Measurement`, ``write(volts)`` commands the amplifier input (or the controller's voltage),
+``safe_state()`` drives the output to the safe voltage as far as the transport allows, ``close()`` releases
+everything and is idempotent. ``limits`` are the hardware's own ranges; every driver clamps what it writes
+to them itself (defence in depth behind the safety supervisor).
+
+Hot-path contract: ``read`` and ``write`` are called once per tick. They must not allocate beyond what the
+transport needs: ``read`` updates and returns the same :class:`Measurement` object each time (valid until
+the next call). Failures raise the typed errors below, never a bare exception.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+from typing import Any, ClassVar
+
+from pydantic import BaseModel, ConfigDict
+
+# Measurement.status bit flags.
+STATUS_OK = 0
+STATUS_STALE = 1  # the device returned its previous sample again (no new conversion)
+STATUS_SATURATED = 2  # a sensor reading at the end of its range
+STATUS_DEVICE_ERROR = 4  # the device reported an error with this sample
+STATUS_NO_LOAD = 8  # this rig has no load sensor: f_n is nan
+
+
+class DriverError(Exception):
+    """A driver failure during a run (exit status 3 when it ends one)."""
+
+
+class DriverTimeout(DriverError):
+    """The device did not answer within the driver's timeout."""
+
+
+class TransportError(DriverError):
+    """The transport failed: port closed, socket reset, bus off, library call failed."""
+
+
+class DeviceReplyError(DriverError):
+    """The device answered, but not with what the protocol allows (garbled, partial, wrong field)."""
+
+
+class DeviceFault(DriverError):
+    """The device reported an error of its own (an error code, an error frame)."""
+
+
+@dataclass(slots=True)
+class Measurement:
+    """One sample from the rig.
+
+    ``t_s``: time of the sample on the loop's clock (s); ``x_um``: displacement (µm); ``f_n``: external load
+    (N, nan when the rig has no load sensor); ``status``: OR of the ``STATUS_*`` flags.
+    """
+
+    t_s: float = 0.0
+    x_um: float = 0.0
+    f_n: float = math.nan
+    status: int = STATUS_OK
+
+
+@dataclass(frozen=True, slots=True)
+class HardwareLimits:
+    """What the hardware can take and report: output voltage range (V) and sensor range (µm)."""
+
+    u_min_v: float
+    u_max_v: float
+    x_min_um: float = -math.inf
+    x_max_um: float = math.inf
+
+    def clamp(self, volts: float) -> float:
+        """``volts`` clamped into [u_min_v, u_max_v]; nan becomes the lower bound's side of zero."""
+        if volts != volts:  # nan: the only value not equal to itself
+            return min(max(0.0, self.u_min_v), self.u_max_v)
+        return min(max(volts, self.u_min_v), self.u_max_v)
+
+
+class DriverSettings(BaseModel):
+    """Base of each driver's ``[driver]`` section model; ``kind`` is consumed by the registry."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    timeout_s: float = 0.05
+
+
+@dataclass(slots=True)
+class DriverContext:
+    """What a driver may use besides its own settings.
+
+    ``now``: the loop's clock in seconds (monotonic, or virtual in tests); ``base_dir``: the rig file's
+    folder, for relative paths (DBC file, model file); ``plant``: the validated ``[plant]`` section, used by
+    the simulated backend and by emulated back-ends of hardware drivers; ``seed``: for anything random.
+    """
+
+    now: Callable[[], float]
+    base_dir: Path = field(default_factory=Path.cwd)
+    plant: Any = None
+    seed: int = 0
+
+
+class Driver(ABC):
+    """Abstract rig driver. Subclasses set ``kind`` and ``Settings`` and implement the abstract methods."""
+
+    kind: ClassVar[str] = ""
+    Settings: ClassVar[type[DriverSettings]] = DriverSettings
+
+    def __init__(self, settings: DriverSettings, context: DriverContext) -> None:
+        self.settings = settings
+        self.context = context
+        self.measurement = Measurement()
+        self.is_open = False
+
+    @property
+    @abstractmethod
+    def limits(self) -> HardwareLimits:
+        """The hardware's voltage and sensor ranges."""
+
+    @property
+    def timeout_s(self) -> float:
+        """Seconds ``read`` waits for the device before raising :class:`DriverTimeout`."""
+        return float(self.settings.timeout_s)
+
+    @abstractmethod
+    def open(self) -> None:
+        """Acquire the transport and bring the device to a known state (output at the safe voltage)."""
+
+    @abstractmethod
+    def close(self) -> None:
+        """Release the transport. Idempotent; never raises for a transport that is already gone."""
+
+    @abstractmethod
+    def read(self) -> Measurement:
+        """The latest sample; raises DriverTimeout, TransportError, DeviceReplyError or DeviceFault."""
+
+    @abstractmethod
+    def write(self, volts: float) -> None:
+        """Command ``volts`` (V), clamped to ``limits`` by the driver itself."""
+
+    def safe_state(self, safe_v: float = 0.0) -> None:
+        """Drive the output to ``safe_v`` (V) at once, as far as the transport allows; never raises."""
+        with contextlib.suppress(DriverError):
+            self.write(safe_v)
+
+    def __enter__(self) -> Driver:
+        self.open()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()

@@ -1,0 +1,372 @@
+"""Rig files: the pydantic models of a rig file's sections, loading, ``--set`` overrides, error lines.
+
+A rig file is TOML with the sections ``loop``, ``driver``, ``controller``, ``reference``, ``safety``,
+``telemetry`` and ``plant`` (the last for the simulated backend and for emulated hardware back-ends).
+Every key carries its unit (``period_s``, ``u_max_v``, ``slew_v_per_s``). Unknown keys are errors.
+The ``driver`` section is validated by the model of the driver kind it names (``drivers.registry``), so a
+third-party driver brings its own settings.
+
+Every failure to load is a :class:`rtloop.errors.BadInputError` whose message is one line naming the
+file, the field and what was expected.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from drivers.base import DriverSettings
+from drivers.registry import UnknownDriverKind, available_kinds, driver_class
+from rtloop import signals
+from rtloop.errors import BadInputError
+from sim_backends.config import PlantConfig
+
+
+class Section(BaseModel):
+    """Base of every rig-file section: unknown keys are errors."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+# --------------------------------------------------------------------------------------------- loop
+class LoopConfig(Section):
+    """The fixed-rate loop: period, duration, clock, overruns, real-time settings, live status."""
+
+    period_s: float = Field(1e-3, gt=0.0, le=1.0, description="sample period T (s)")
+    duration_s: float | None = Field(
+        None, gt=0.0, description="run length (s); none runs until SIGINT/SIGTERM"
+    )
+    clock: Literal["realtime", "virtual"] = Field(
+        "realtime", description="realtime: monotonic clock; virtual: jumps to each deadline (tests)"
+    )
+    spin_s: float = Field(2e-4, ge=0.0, description="the last part of each period is spun, not slept (s)")
+    overrun_policy: Literal["skip", "catch_up"] = Field(
+        "skip", description="skip: next deadline after now; catch_up: run the missed ticks at once"
+    )
+    max_consecutive_overruns: int = Field(
+        20, ge=0, description="fault after this many overruns in a row; 0 never faults"
+    )
+    sched_fifo_priority: int = Field(0, ge=0, le=99, description="SCHED_FIFO priority; 0 leaves the policy")
+    cpu_affinity: list[int] = Field(default_factory=list, description="CPUs to pin the loop thread to")
+    mlockall: bool = Field(False, description="lock all pages in memory for the run")
+    gc_freeze: bool = Field(True, description="hold the garbage collector off during the run")
+    status_interval_s: float = Field(1.0, gt=0.0, description="live status period (s)")
+    status_file: str | None = Field(None, description="JSON status file, mode 0600; none: no file")
+
+    @model_validator(mode="after")
+    def _spin_within_period(self) -> LoopConfig:
+        if self.spin_s > self.period_s:
+            raise ValueError(f"spin_s ({self.spin_s}) must not exceed period_s ({self.period_s})")
+        return self
+
+
+# --------------------------------------------------------------------------------------------- safety
+class SafetyConfig(Section):
+    """The safety supervisor between controller and driver."""
+
+    u_min_v: float = Field(0.0, description="lowest voltage the rig may see (V)")
+    u_max_v: float = Field(100.0, description="highest voltage the rig may see (V)")
+    slew_v_per_s: float = Field(2.0e5, gt=0.0, description="largest voltage rate (V/s)")
+    safe_v: float = Field(0.0, description="voltage a fault ramps to (V)")
+    ramp_s: float = Field(0.05, ge=0.0, description="time to ramp to safe_v on a fault or stop (s)")
+    x_min_um: float = Field(-math.inf, description="displacement envelope, low end (µm)")
+    x_max_um: float = Field(math.inf, description="displacement envelope, high end (µm)")
+    stale_ticks: int = Field(
+        50, ge=0, description="fault after this many samples in a row flagged stale; 0 never"
+    )
+    stuck_ticks: int = Field(
+        200, ge=0, description="fault when x is bit-identical this many ticks while u moves; 0 never"
+    )
+    stuck_min_du_v: float = Field(
+        1.0, ge=0.0, description="voltage change over the stuck window that makes a frozen x suspicious (V)"
+    )
+    max_driver_timeouts: int = Field(3, ge=1, description="fault after this many driver timeouts in a row")
+
+    @model_validator(mode="after")
+    def _ranges(self) -> SafetyConfig:
+        if not self.u_max_v > self.u_min_v:
+            raise ValueError(f"u_max_v ({self.u_max_v}) must be greater than u_min_v ({self.u_min_v})")
+        if not self.u_min_v <= self.safe_v <= self.u_max_v:
+            raise ValueError(f"safe_v ({self.safe_v}) must lie in [u_min_v, u_max_v]")
+        if not self.x_max_um > self.x_min_um:
+            raise ValueError("x_max_um must be greater than x_min_um")
+        return self
+
+
+# --------------------------------------------------------------------------------------------- telemetry
+class TelemetryConfig(Section):
+    """Recording of every tick."""
+
+    record: str | None = Field(None, description="native recording path; none records nothing")
+    block_s: float = Field(0.1, gt=0.0, le=10.0, description="one recorded block spans this long (s)")
+    ring_blocks: int = Field(32, ge=2, description="blocks the ring holds before the loop must wait")
+
+
+# --------------------------------------------------------------------------------------------- reference
+class _Ref(Section):
+    ramp_s: float = Field(0.0, ge=0.0, description="raised-cosine fade-in (s)")
+
+
+class SineRef(_Ref):
+    kind: Literal["sine"] = "sine"
+    amplitude_um: float = 10.0
+    freq_hz: float = Field(5.0, gt=0.0)
+    offset_um: float = 0.0
+
+    def build(self, base_dir: Path) -> signals.Waveform:
+        return signals.Sine(self.amplitude_um, self.freq_hz, self.offset_um, ramp_s=self.ramp_s)
+
+
+class MultiSineRef(_Ref):
+    kind: Literal["multisine"] = "multisine"
+    amplitudes_um: list[float] = Field(min_length=1)
+    freqs_hz: list[Annotated[float, Field(gt=0.0)]] = Field(min_length=1)
+    offset_um: float = 0.0
+
+    @model_validator(mode="after")
+    def _lengths(self) -> MultiSineRef:
+        if len(self.amplitudes_um) != len(self.freqs_hz):
+            raise ValueError("amplitudes_um and freqs_hz must have the same length")
+        return self
+
+    def build(self, base_dir: Path) -> signals.Waveform:
+        return signals.MultiSine(self.amplitudes_um, self.freqs_hz, self.offset_um, ramp_s=self.ramp_s)
+
+
+class TriangleRef(_Ref):
+    kind: Literal["triangle"] = "triangle"
+    amplitude_um: float = 10.0
+    freq_hz: float = Field(5.0, gt=0.0)
+    offset_um: float = 0.0
+
+    def build(self, base_dir: Path) -> signals.Waveform:
+        return signals.Triangle(self.amplitude_um, self.freq_hz, self.offset_um, ramp_s=self.ramp_s)
+
+
+class StepsRef(_Ref):
+    kind: Literal["steps"] = "steps"
+    times_s: list[float] = Field(min_length=1)
+    levels_um: list[float] = Field(min_length=1)
+    initial_um: float = 0.0
+
+    @model_validator(mode="after")
+    def _lengths(self) -> StepsRef:
+        if len(self.times_s) != len(self.levels_um):
+            raise ValueError("times_s and levels_um must have the same length")
+        if any(b <= a for a, b in zip(self.times_s, self.times_s[1:], strict=False)):
+            raise ValueError("times_s must be strictly increasing")
+        return self
+
+    def build(self, base_dir: Path) -> signals.Waveform:
+        return signals.Steps(self.times_s, self.levels_um, self.initial_um)
+
+
+class TvSineRef(_Ref):
+    """The paper's time-varying-frequency sine (Fig. 9)."""
+
+    kind: Literal["tv_sine"] = "tv_sine"
+    amplitude_um: float = 10.0
+    f0_hz: float = Field(5.0, gt=0.0)
+    f1_hz: float = Field(100.0, gt=0.0)
+    period_s: float = Field(2.0, gt=0.0, description="one sweep f0 → f1 → f0 (s)")
+    offset_um: float = 0.0
+
+    def build(self, base_dir: Path) -> signals.Waveform:
+        return signals.TimeVaryingSine(
+            self.amplitude_um, self.f0_hz, self.f1_hz, self.period_s, self.offset_um, ramp_s=self.ramp_s
+        )
+
+
+class FileRef(_Ref):
+    """A trajectory from a CSV file with columns ``t_s`` and ``column`` (µm)."""
+
+    kind: Literal["file"] = "file"
+    path: str
+    column: str = "x_um"
+
+    def build(self, base_dir: Path) -> signals.Waveform:
+        from rtloop.telemetry.tables import read_table
+
+        p = resolve_path(base_dir, self.path)
+        table = read_table(p, required=("t_s", self.column))
+        return signals.Tabulated(table["t_s"], table[self.column])
+
+
+ReferenceConfig = Annotated[
+    SineRef | MultiSineRef | TriangleRef | StepsRef | TvSineRef | FileRef, Field(discriminator="kind")
+]
+
+
+# --------------------------------------------------------------------------------------------- controller
+class ControllerConfig(Section):
+    """Which controller runs at each tick and its parameters (see ``rtloop.control``)."""
+
+    kind: Literal["mrac", "feedforward", "pid"] = Field("mrac", description="the Controller behind the seam")
+    model: str | None = Field(None, description="hysteresis model JSON (relative to the rig file)")
+
+
+# --------------------------------------------------------------------------------------------- driver
+class DriverSection(Section):
+    """``[driver]``: ``kind`` names the driver; every other key belongs to that driver's Settings."""
+
+    model_config = ConfigDict(extra="allow")
+    kind: str = "sim"
+
+
+class RigConfig(Section):
+    """A whole rig file."""
+
+    name: str = Field("", description="free text naming the rig")
+    loop: LoopConfig = Field(default_factory=LoopConfig)
+    driver: DriverSection = Field(default_factory=DriverSection)
+    controller: ControllerConfig = Field(default_factory=ControllerConfig)
+    reference: ReferenceConfig = Field(default_factory=SineRef)
+    safety: SafetyConfig = Field(default_factory=SafetyConfig)
+    telemetry: TelemetryConfig = Field(default_factory=TelemetryConfig)
+    plant: PlantConfig = Field(default_factory=PlantConfig)
+
+
+class Rig:
+    """A loaded rig file: the validated sections, the driver's own settings, where the file lives."""
+
+    def __init__(
+        self, config: RigConfig, driver_settings: DriverSettings, path: Path | None, raw: dict[str, Any]
+    ):
+        self.config = config
+        self.driver_settings = driver_settings
+        self.path = path
+        self.raw = raw  # the merged TOML tree (after --set), recorded in a recording's header
+        self.base_dir = path.parent if path is not None else Path.cwd()
+
+    def resolve(self, relative: str) -> Path:
+        """A path named in the rig file, relative to the rig file's folder."""
+        return resolve_path(self.base_dir, relative)
+
+
+def resolve_path(base_dir: Path, name: str) -> Path:
+    """``name`` if absolute, else relative to ``base_dir``."""
+    p = Path(name).expanduser()
+    return p if p.is_absolute() else base_dir / p
+
+
+# --------------------------------------------------------------------------------------------- loading
+def parse_override(item: str) -> tuple[list[str], Any]:
+    """``section.key=value`` → (["section", "key"], value); the value is read as a TOML literal
+    (numbers, booleans, strings in quotes, arrays), and as a bare string when it is not one."""
+    if "=" not in item:
+        raise BadInputError("--set", item, "expected section.key=value")
+    key, _, text = item.partition("=")
+    path = [p.strip() for p in key.strip().split(".")]
+    if not path or any(not p for p in path):
+        raise BadInputError("--set", item, "expected section.key=value with a dotted key")
+    try:
+        value = tomllib.loads(f"v = {text.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = text.strip()
+    return path, value
+
+
+def apply_overrides(tree: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """``tree`` with each ``section.key=value`` of ``overrides`` set (sections created as needed)."""
+    for item in overrides:
+        path, value = parse_override(item)
+        node = tree
+        for part in path[:-1]:
+            child = node.get(part)
+            if not isinstance(child, dict):
+                child = {}
+                node[part] = child
+            node = child
+        node[path[-1]] = value
+    return tree
+
+
+def format_validation_error(source: str, err: ValidationError, prefix: str = "") -> BadInputError:
+    """The first error of ``err`` as one line naming the field (dotted) and what was expected."""
+    first = err.errors()[0]
+    loc_parts = [str(p) for p in first.get("loc", ())]
+    # discriminated unions put the tag into the location ("reference.sine.freq_hz"); drop it
+    tags = {"sine", "multisine", "triangle", "steps", "tv_sine", "file"}
+    if len(loc_parts) >= 2 and loc_parts[0] == "reference" and loc_parts[1] in tags:
+        loc_parts.pop(1)
+    where = ".".join(([prefix] if prefix else []) + loc_parts) or None
+    kind = first.get("type", "")
+    msg = str(first.get("msg", "invalid value"))
+    if kind == "extra_forbidden":
+        expected = "unknown key"
+    elif kind == "missing":
+        expected = "required key is missing"
+    else:
+        if msg.startswith("Input should be "):
+            expected = "expected " + msg.removeprefix("Input should be ")
+        elif msg.startswith("Value error, "):
+            expected = msg.removeprefix("Value error, ")
+        else:
+            expected = msg[:1].lower() + msg[1:]
+        got = first.get("input")
+        if got is not None and not isinstance(got, dict | list):
+            expected += f", got {got!r}"
+    return BadInputError(source, where, expected)
+
+
+def load_rig(path: str | Path | None, overrides: list[str] | None = None) -> Rig:
+    """Read, merge ``--set`` overrides into, and validate a rig file (``None``: all defaults)."""
+    overrides = overrides or []
+    source = str(path) if path is not None else "<defaults>"
+    tree: dict[str, Any] = {}
+    p: Path | None = None
+    if path is not None:
+        p = Path(path)
+        try:
+            text = p.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise BadInputError(source, None, "no such rig file") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise BadInputError(source, None, f"cannot read the rig file ({exc})") from None
+        try:
+            tree = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise BadInputError(source, None, f"TOML syntax error: {exc}") from None
+    tree = apply_overrides(tree, overrides)
+    try:
+        config = RigConfig.model_validate(tree)
+    except ValidationError as exc:
+        raise format_validation_error(source, exc) from None
+    driver_raw = dict(config.driver.model_extra or {})
+    try:
+        cls = driver_class(config.driver.kind)
+    except UnknownDriverKind:
+        raise BadInputError(
+            source,
+            "driver.kind",
+            f"expected one of {', '.join(available_kinds())}, got {config.driver.kind!r}",
+        ) from None
+    try:
+        settings = cls.Settings.model_validate(driver_raw)
+    except ValidationError as exc:
+        raise format_validation_error(source, exc, prefix="driver") from None
+    return Rig(config, settings, p, tree)
+
+
+def rig_schema() -> dict[str, Any]:
+    """The JSON schema of a rig file, with the ``driver`` section as one alternative per built-in kind."""
+    schema = RigConfig.model_json_schema()
+    alternatives = []
+    for kind in available_kinds():
+        try:
+            cls = driver_class(kind)
+        except Exception:  # a kind whose module cannot import here still has a name
+            continue
+        sub = cls.Settings.model_json_schema()
+        sub.setdefault("properties", {})["kind"] = {"const": kind}
+        sub.setdefault("required", []).append("kind")
+        sub["title"] = f"driver kind {kind!r}"
+        alternatives.append(sub)
+    if alternatives:
+        schema.setdefault("properties", {})["driver"] = {"anyOf": alternatives}
+    return json.loads(json.dumps(schema, default=str))

@@ -1,0 +1,1 @@
+"""Runtime: clocks, the fixed-rate loop, the jitter monitor, the safety supervisor and the daemon."""

@@ -1,0 +1,229 @@
+"""Measured traces: CSV tables in DESIGN's columns and native recordings, read and checked.
+
+CSV: a header row, then one row per sample; columns ``t_s``, ``u_v``, ``x_um`` and ``f_n`` where a load
+was applied. Any other columns are kept (``Trace.extra``) and ignored. Every problem is a
+:class:`rtloop.errors.BadInputError` naming the file, the column or line, and what was expected.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from rtloop.errors import BadInputError
+
+FloatArray = NDArray[np.float64]
+
+RECORDING_MAGIC = b"RTLREC\x00\x01"
+"""First 8 bytes of a native recording (``rtloop.telemetry.recording``)."""
+
+
+def read_table(path: str | Path, required: Sequence[str] = ()) -> dict[str, FloatArray]:
+    """All columns of a CSV file as float arrays; ``required`` columns must be present and finite."""
+    p = Path(path)
+    src = str(p)
+    try:
+        with p.open(newline="", encoding="utf-8") as fh:
+            reader = csv.reader(fh)
+            try:
+                header = next(reader)
+            except StopIteration:
+                raise BadInputError(src, None, "empty file, expected a header row") from None
+            names = [h.strip() for h in header]
+            if len(set(names)) != len(names):
+                raise BadInputError(src, "line 1", "duplicate column names in the header")
+            missing = [c for c in required if c not in names]
+            if missing:
+                raise BadInputError(
+                    src, "header", f"missing column {missing[0]!r} (found: {', '.join(names)})"
+                )
+            rows: list[list[float]] = []
+            for lineno, row in enumerate(reader, start=2):
+                if not row or all(not c.strip() for c in row):
+                    continue
+                if len(row) != len(names):
+                    raise BadInputError(
+                        src, f"line {lineno}", f"expected {len(names)} fields, found {len(row)}"
+                    )
+                try:
+                    rows.append([float(c) for c in row])
+                except ValueError:
+                    text = next(c for c in row if not _is_float(c))
+                    raise BadInputError(src, f"line {lineno}", f"expected a number, got {text!r}") from None
+    except FileNotFoundError:
+        raise BadInputError(src, None, "no such file") from None
+    except UnicodeDecodeError:
+        raise BadInputError(src, None, "not a UTF-8 text file; expected CSV") from None
+    except IsADirectoryError:
+        raise BadInputError(src, None, "is a directory, expected a CSV file") from None
+    if not rows:
+        raise BadInputError(src, None, "no data rows after the header")
+    data = np.asarray(rows, dtype=float)
+    table = {name: np.ascontiguousarray(data[:, j]) for j, name in enumerate(names)}
+    for c in required:
+        bad = np.flatnonzero(~np.isfinite(table[c]))
+        if bad.size:
+            raise BadInputError(src, f"line {int(bad[0]) + 2}", f"column {c!r}: expected a finite number")
+    return table
+
+
+def _is_float(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+@dataclass
+class Trace:
+    """One measured record: time (s), drive voltage (V), displacement (µm), load (N) when there was one."""
+
+    t_s: FloatArray
+    u_v: FloatArray
+    x_um: FloatArray
+    f_n: FloatArray | None = None
+    source: str = ""
+    extra: dict[str, FloatArray] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.t_s.shape[0])
+
+    @property
+    def has_load(self) -> bool:
+        """True when the trace carries a load column with some non-zero load."""
+        return self.f_n is not None and bool(np.any(self.f_n != 0.0))
+
+    @property
+    def dt_s(self) -> float:
+        """Median sample interval (s)."""
+        return float(np.median(np.diff(self.t_s))) if len(self) > 1 else math.nan
+
+    def load(self) -> FloatArray:
+        """The load column, zeros when the trace has none."""
+        return self.f_n if self.f_n is not None else np.zeros_like(self.t_s)
+
+    def window_mask(self, window: tuple[float, float] | None) -> NDArray[np.bool_]:
+        """Samples with t0 <= t < t1; the whole trace for ``None``. An empty window is bad input."""
+        if window is None:
+            return np.ones(len(self), dtype=bool)
+        t0, t1 = window
+        mask = (self.t_s >= t0) & (self.t_s < t1)
+        if not mask.any():
+            raise BadInputError(
+                self.source,
+                "window",
+                f"{t0:g}:{t1:g} holds no samples (the data spans {self.t_s[0]:g} to {self.t_s[-1]:g} s)",
+            )
+        return mask
+
+    def digest(self) -> str:
+        """SHA-256 of the t, u, x (and F) columns: identifies the data a model was fitted on."""
+        h = hashlib.sha256()
+        for a in (self.t_s, self.u_v, self.x_um) + ((self.f_n,) if self.f_n is not None else ()):
+            h.update(np.ascontiguousarray(a, dtype="<f8").tobytes())
+        return h.hexdigest()
+
+    def slice(self, mask: NDArray[np.bool_]) -> Trace:
+        """A new trace of the selected samples."""
+        return Trace(
+            self.t_s[mask],
+            self.u_v[mask],
+            self.x_um[mask],
+            None if self.f_n is None else self.f_n[mask],
+            self.source,
+            {k: v[mask] for k, v in self.extra.items()},
+        )
+
+
+def check_trace(trace: Trace) -> Trace:
+    """``trace`` after checking that time increases strictly and every value is finite."""
+    src = trace.source
+    if len(trace) < 2:
+        raise BadInputError(src, None, "expected at least 2 samples")
+    d = np.diff(trace.t_s)
+    bad = np.flatnonzero(~(d > 0))
+    if bad.size:
+        i = int(bad[0]) + 1
+        raise BadInputError(
+            src,
+            f"line {i + 2}",
+            f"t_s must increase strictly, got {trace.t_s[i]:g} after {trace.t_s[i - 1]:g}",
+        )
+    cols: list[tuple[str, FloatArray]] = [("t_s", trace.t_s), ("u_v", trace.u_v), ("x_um", trace.x_um)]
+    if trace.f_n is not None:
+        cols.append(("f_n", trace.f_n))
+    for name, col in cols:
+        nonfinite = np.flatnonzero(~np.isfinite(col))
+        if nonfinite.size:
+            raise BadInputError(
+                src, f"line {int(nonfinite[0]) + 2}", f"column {name!r}: expected a finite number"
+            )
+    return trace
+
+
+def trace_from_columns(columns: Mapping[str, FloatArray], source: str) -> Trace:
+    """A checked trace from named columns (``t_s``, ``u_v``, ``x_um``, optional ``f_n``, others kept)."""
+    for c in ("t_s", "u_v", "x_um"):
+        if c not in columns:
+            raise BadInputError(source, None, f"missing column {c!r}")
+    f = columns.get("f_n")
+    if f is not None and np.all(np.isnan(f)):
+        f = None  # a recording of a rig without a load sensor
+    extra = {
+        k: np.asarray(v, dtype=float) for k, v in columns.items() if k not in ("t_s", "u_v", "x_um", "f_n")
+    }
+    tr = Trace(
+        np.asarray(columns["t_s"], dtype=float),
+        np.asarray(columns["u_v"], dtype=float),
+        np.asarray(columns["x_um"], dtype=float),
+        None if f is None else np.asarray(f, dtype=float),
+        source,
+        extra,
+    )
+    return check_trace(tr)
+
+
+def read_trace(path: str | Path) -> Trace:
+    """A checked trace from a CSV file or a native recording (recognised by its first bytes)."""
+    p = Path(path)
+    try:
+        with p.open("rb") as fh:
+            head = fh.read(len(RECORDING_MAGIC))
+    except FileNotFoundError:
+        raise BadInputError(str(p), None, "no such file") from None
+    except IsADirectoryError:
+        raise BadInputError(str(p), None, "is a directory, expected a CSV file or a recording") from None
+    if head == RECORDING_MAGIC:
+        from rtloop.telemetry.recording import read_recording
+
+        rec = read_recording(p)
+        return trace_from_columns(rec.columns, str(p))
+    table = read_table(p, required=("t_s", "u_v", "x_um"))
+    return trace_from_columns(table, str(p))
+
+
+def read_traces(paths: Iterable[str | Path]) -> list[Trace]:
+    """Each of ``paths`` read by :func:`read_trace`."""
+    return [read_trace(p) for p in paths]
+
+
+def write_csv(path: str | Path, columns: Mapping[str, FloatArray]) -> None:
+    """Write equal-length columns as CSV with a header row (full float precision)."""
+    names = list(columns)
+    arrays = [np.asarray(columns[n]) for n in names]
+    n = {a.shape[0] for a in arrays}
+    if len(n) != 1:
+        raise ValueError("columns must have equal length")
+    with Path(path).open("w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh)
+        w.writerow(names)
+        for row in zip(*(a.tolist() for a in arrays), strict=True):
+            w.writerow([repr(v) if isinstance(v, float) else v for v in row])
