@@ -1,0 +1,350 @@
+"""The one registry of the unmodelled effects of DESIGN's vocabulary.
+
+Each :class:`Effect` says: its name (the ``[plant.<name>]`` section and the ``diagnose`` vocabulary), its
+parameter model (units and physical ranges, in ``sim_backends.config``), the block it acts in, the data
+columns a recording needs for the effect to be identifiable (``load_coupling`` needs ``f_n``), a sampler
+of random physically plausible parameters (``sample(rng)``), and the parameters a fit may vary, with bounds
+and whether to search them on a log scale.
+
+The samplers draw values a typical excitation (sines of 5–100 Hz at tens of volts, multisines, steps) at a
+typical sampling rate (≥ 5 kHz) over a typical record (≥ 10 s) reveals, and that the effects do not mimic
+each other: the amplifier's low-pass is second order with a visible corner, the slew limit bites on fast
+large signals only, the delay is a pure shift, creep acts on seconds after a change, drift is independent
+of the input, rate dependence widens the loop with the rate only, the sensor's gain and offset are static.
+
+Helpers: :func:`with_effect` (a config with one effect switched on with given parameters),
+:func:`noise_free` (all noise off, for deterministic twins), :func:`without_effects`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sim_backends.config import (
+    EFFECT_NAMES,
+    AmplifierLowpassParams,
+    AmplifierSlewParams,
+    CreepParams,
+    EffectParams,
+    LoadCouplingParams,
+    PlantConfig,
+    RateDependenceParams,
+    ResonanceParams,
+    SensorDelayParams,
+    SensorGainOffsetParams,
+    ThermalDriftParams,
+)
+
+Block = Literal["amplifier", "hysteresis", "creep", "mechanics", "sensor"]
+BASE_COLUMNS: tuple[str, ...] = ("t_s", "u_v", "x_um")
+
+
+@dataclass(frozen=True)
+class FitParam:
+    """One parameter a fit may vary: its field name, bounds (in its unit) and whether to search in log."""
+
+    name: str
+    lo: float
+    hi: float
+    log: bool = False
+
+    def to_unit(self, value: float) -> float:
+        """``value`` mapped to [0, 1] over the bounds (log-scaled when ``log``)."""
+        if self.log:
+            return (math.log(value) - math.log(self.lo)) / (math.log(self.hi) - math.log(self.lo))
+        return (value - self.lo) / (self.hi - self.lo)
+
+    def from_unit(self, x: float) -> float:
+        """The inverse of :meth:`to_unit` (``x`` clipped to [0, 1])."""
+        x = min(max(float(x), 0.0), 1.0)
+        if self.log:
+            return math.exp(math.log(self.lo) + x * (math.log(self.hi) - math.log(self.lo)))
+        return self.lo + x * (self.hi - self.lo)
+
+
+Sampler = Callable[[np.random.Generator], dict[str, float]]
+
+
+@dataclass(frozen=True)
+class Effect:
+    """One registry entry (see the module docstring)."""
+
+    name: str
+    params: type[EffectParams]
+    block: Block
+    needs: tuple[str, ...]
+    fit: tuple[FitParam, ...]
+    sampler: Sampler
+    description: str
+
+    def sample(self, rng: np.random.Generator) -> EffectParams:
+        """Random physically plausible parameters, switched on."""
+        return self.params(enabled=True, **self.sampler(rng))
+
+    def default(self) -> EffectParams:
+        """The model's default parameters, switched on."""
+        return self.params(enabled=True)
+
+    def identifiable(self, columns: Sequence[str]) -> bool:
+        """Whether data with these columns can reveal the effect."""
+        return all(c in columns for c in self.needs)
+
+    def fit_vector(self, params: EffectParams) -> NDArray[np.float64]:
+        """The fit parameters' values of ``params``, in the order of ``fit``."""
+        return np.array([float(getattr(params, f.name)) for f in self.fit])
+
+    def with_fit_vector(self, values: Sequence[float], base: EffectParams | None = None) -> EffectParams:
+        """``base`` (default: the defaults) with the fit parameters set to ``values``, switched on."""
+        if len(values) != len(self.fit):
+            raise ValueError(f"{self.name}: expected {len(self.fit)} values, got {len(values)}")
+        b = base if base is not None else self.default()
+        update: dict[str, Any] = {f.name: float(v) for f, v in zip(self.fit, values, strict=True)}
+        return self.params.model_validate({**b.model_dump(), **update, "enabled": True})
+
+
+def _log_uniform(rng: np.random.Generator, lo: float, hi: float) -> float:
+    return float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
+
+
+def _signed(rng: np.random.Generator, lo: float, hi: float, log: bool = True) -> float:
+    mag = _log_uniform(rng, lo, hi) if log else float(rng.uniform(lo, hi))
+    return mag if rng.random() < 0.5 else -mag
+
+
+def _rate_dependence(rng: np.random.Generator) -> dict[str, float]:
+    return {
+        # 0.05–0.3 µm per kV/s: 1–6 µm extra half-width at the paper's 50 V, 100 Hz (20 kV/s mean)
+        "half_width_um_per_kv_s": _log_uniform(rng, 0.05, 0.3),
+        "threshold_v": _log_uniform(rng, 1.0, 10.0),
+        "rate_tau_s": _log_uniform(rng, 1e-3, 1e-2),
+    }
+
+
+def _load_coupling(rng: np.random.Generator) -> dict[str, float]:
+    return {
+        # PZT's d33 rises or falls with compressive prestress by a few % per 100 N on a 10 mm stack
+        "gain_change_per_kn": _signed(rng, 0.05, 0.3),
+        "compliance_um_per_kn": _log_uniform(rng, 1.0, 10.0),
+        "threshold_n": _log_uniform(rng, 2.0, 20.0),
+    }
+
+
+def _creep(rng: np.random.Generator) -> dict[str, float]:
+    return {
+        "gamma_per_decade": _log_uniform(rng, 0.005, 0.03),  # PI: "about 1 % per time decade"
+        "tau_min_s": _log_uniform(rng, 0.005, 0.05),
+        "tau_max_s": _log_uniform(rng, 20.0, 200.0),
+    }
+
+
+def _amplifier_lowpass(rng: np.random.Generator) -> dict[str, float]:
+    return {
+        # a piezo amplifier's small-signal bandwidth falls with the load capacitance: 0.2–2 kHz on µF stacks
+        "bandwidth_hz": _log_uniform(rng, 200.0, 2000.0),
+        "damping_ratio": float(rng.uniform(0.5, 1.0)),
+    }
+
+
+def _amplifier_slew(rng: np.random.Generator) -> dict[str, float]:
+    return {
+        # 30–200 mA into 3–10 µF: 3–70 kV/s, which bites on 50 V sines above ~10–200 Hz and on steps
+        "current_max_a": _log_uniform(rng, 0.03, 0.2),
+        "capacitance_uf": float(rng.uniform(3.0, 10.0)),
+    }
+
+
+def _sensor_delay(rng: np.random.Generator) -> dict[str, float]:
+    return {"delay_s": _log_uniform(rng, 2e-4, 2e-3)}  # filter group delay, conversion, fieldbus
+
+
+def _resonance(rng: np.random.Generator) -> dict[str, float]:
+    return {
+        # a stack carrying a tool holder: first mode 1–3 kHz, Q of 2.5–25
+        "f_res_hz": _log_uniform(rng, 1000.0, 3000.0),
+        "damping_ratio": _log_uniform(rng, 0.02, 0.2),
+    }
+
+
+def _thermal_drift(rng: np.random.Generator) -> dict[str, float]:
+    return {
+        "rate_um_per_s": _signed(rng, 0.005, 0.05),  # a mount warming by mK/s
+        "tau_s": _log_uniform(rng, 100.0, 1000.0),
+    }
+
+
+def _sensor_gain_offset(rng: np.random.Generator) -> dict[str, float]:
+    return {
+        "gain_error": _signed(rng, 0.01, 0.05, log=False),
+        "offset_um": _signed(rng, 0.1, 2.0, log=False),
+    }
+
+
+_LOAD_COLUMNS = (*BASE_COLUMNS, "f_n")
+
+EFFECTS: dict[str, Effect] = {
+    e.name: e
+    for e in (
+        Effect(
+            "rate_dependence",
+            RateDependenceParams,
+            "hysteresis",
+            BASE_COLUMNS,
+            (
+                FitParam("half_width_um_per_kv_s", 0.005, 2.0, log=True),
+                FitParam("threshold_v", 0.2, 50.0, log=True),
+                FitParam("rate_tau_s", 1e-4, 0.1, log=True),
+            ),
+            _rate_dependence,
+            "the loop widens with the voltage rate |du/dt|",
+        ),
+        Effect(
+            "load_coupling",
+            LoadCouplingParams,
+            "hysteresis",
+            _LOAD_COLUMNS,
+            (
+                FitParam("gain_change_per_kn", -0.8, 0.8),
+                FitParam("compliance_um_per_kn", 0.05, 100.0, log=True),
+                FitParam("threshold_n", 0.1, 200.0, log=True),
+            ),
+            _load_coupling,
+            "the load changes the voltage gain and adds a hysteretic load branch",
+        ),
+        Effect(
+            "creep",
+            CreepParams,
+            "creep",
+            BASE_COLUMNS,
+            (
+                FitParam("gamma_per_decade", 1e-4, 0.2, log=True),
+                FitParam("tau_min_s", 1e-3, 1.0, log=True),
+            ),
+            _creep,
+            "slow logarithmic-like growth after a change of voltage",
+        ),
+        Effect(
+            "amplifier_lowpass",
+            AmplifierLowpassParams,
+            "amplifier",
+            BASE_COLUMNS,
+            (
+                FitParam("bandwidth_hz", 20.0, 2.0e4, log=True),
+                FitParam("damping_ratio", 0.2, 1.5),
+            ),
+            _amplifier_lowpass,
+            "the amplifier's small-signal bandwidth (second-order low-pass)",
+        ),
+        Effect(
+            "amplifier_slew",
+            AmplifierSlewParams,
+            "amplifier",
+            BASE_COLUMNS,
+            # only I_max / C is visible: the fit varies the current at the configured capacitance
+            (FitParam("current_max_a", 1e-3, 10.0, log=True),),
+            _amplifier_slew,
+            "the voltage rate limit I_max / C of the amplifier's current into the stack",
+        ),
+        Effect(
+            "sensor_delay",
+            SensorDelayParams,
+            "sensor",
+            BASE_COLUMNS,
+            (FitParam("delay_s", 0.0, 0.01),),
+            _sensor_delay,
+            "a transport delay of the displacement reading",
+        ),
+        Effect(
+            "resonance",
+            ResonanceParams,
+            "mechanics",
+            BASE_COLUMNS,
+            (
+                # the upper bound keeps ≥ 5 internal steps per period at the default 20 µs step
+                FitParam("f_res_hz", 200.0, 7000.0, log=True),
+                FitParam("damping_ratio", 1e-3, 1.0, log=True),
+            ),
+            _resonance,
+            "the stack's first mechanical resonance (mass-spring-damper)",
+        ),
+        Effect(
+            "thermal_drift",
+            ThermalDriftParams,
+            "creep",
+            BASE_COLUMNS,
+            # τ of hundreds of seconds is beyond most records: the fit varies the rate at the given τ
+            (FitParam("rate_um_per_s", -0.5, 0.5),),
+            _thermal_drift,
+            "slow input-independent drift of the displacement",
+        ),
+        Effect(
+            "sensor_gain_offset",
+            SensorGainOffsetParams,
+            "sensor",
+            BASE_COLUMNS,
+            (
+                FitParam("gain_error", -0.3, 0.3),
+                FitParam("offset_um", -20.0, 20.0),
+            ),
+            _sensor_gain_offset,
+            "a gain and offset error of the displacement sensor",
+        ),
+    )
+}
+
+if tuple(EFFECTS) != EFFECT_NAMES:  # the registry and PlantConfig's fields are one list
+    raise RuntimeError("sim_backends.effects.EFFECTS must list exactly config.EFFECT_NAMES, in order")
+
+
+def effect(name: str) -> Effect:
+    """The registry entry of ``name``; KeyError naming the vocabulary when unknown."""
+    try:
+        return EFFECTS[name]
+    except KeyError:
+        raise KeyError(f"unknown effect {name!r}; expected one of {', '.join(EFFECT_NAMES)}") from None
+
+
+def with_effect(
+    config: PlantConfig,
+    name: str,
+    params: EffectParams | Mapping[str, Any] | None = None,
+) -> PlantConfig:
+    """A copy of ``config`` with the effect ``name`` switched on, with ``params`` (a params model or a
+    mapping of its fields; default: the config's own values of that effect)."""
+    entry = effect(name)
+    current = getattr(config, name)
+    if params is None:
+        values: dict[str, Any] = current.model_dump()
+    elif isinstance(params, EffectParams):
+        values = params.model_dump()
+    else:
+        values = {**current.model_dump(), **dict(params)}
+    values["enabled"] = True
+    entry.params.model_validate(values)  # names the effect's own field when a value is out of range
+    return _revalidated(config, {name: values})
+
+
+def without_effects(config: PlantConfig, names: Sequence[str] | None = None) -> PlantConfig:
+    """A copy of ``config`` with the effects ``names`` (default: all) switched off."""
+    chosen = EFFECT_NAMES if names is None else tuple(names)
+    for n in chosen:
+        effect(n)
+    return _revalidated(config, {n: {**getattr(config, n).model_dump(), "enabled": False} for n in chosen})
+
+
+def noise_free(config: PlantConfig) -> PlantConfig:
+    """A copy of ``config`` with every noise source off (displacement and load-cell noise σ = 0), for
+    deterministic twins. Quantization and everything else stay as configured."""
+    return _revalidated(
+        config, {"sensor": {**config.sensor.model_dump(), "noise_um": 0.0, "load_noise_n": 0.0}}
+    )
+
+
+def _revalidated(config: PlantConfig, update: Mapping[str, Any]) -> PlantConfig:
+    """``config`` with whole sections replaced, validated as a rig file's ``[plant]`` is."""
+    return PlantConfig.model_validate({**config.model_dump(), **update})
