@@ -109,8 +109,146 @@ def _add_config(sub: Any) -> None:
     s.set_defaults(handler=_cmd_config_schema)
 
 
+# =========================================================================================== identify
+def parse_window(text: str | None) -> tuple[float, float] | None:
+    """``T0:T1`` (s) → (t0, t1); either side may be empty (``:5``, ``3:``)."""
+    if text is None:
+        return None
+    t0s, sep, t1s = text.partition(":")
+    try:
+        if not sep:
+            raise ValueError
+        t0 = float(t0s) if t0s.strip() else -math.inf
+        t1 = float(t1s) if t1s.strip() else math.inf
+    except ValueError:
+        raise BadInputError("--window", text, "expected T0:T1 in seconds, e.g. 4:7") from None
+    if not t1 > t0:
+        raise BadInputError("--window", text, "expected T1 > T0")
+    return (t0, t1)
+
+
+def _cmd_identify(args: argparse.Namespace) -> int:
+    from rtloop.identify.fit import FitOptions, identify
+    from rtloop.identify.modelfile import save_model
+    from rtloop.telemetry.tables import read_traces
+
+    window = parse_window(args.window)
+    traces = read_traces(args.data)
+    opts = FitOptions(
+        kind=args.model,
+        n_operators=args.operators,
+        n_load_operators=args.load_operators,
+        deadzones=args.deadzones,
+        rate_tau_s=args.rate_tau_s,
+        hidden=args.hidden,
+        network_method=args.train,
+        seed=args.seed,
+    )
+    res = identify(traces, window, opts)
+    fit = {
+        "data": res.data,
+        "window_s": list(window) if window else None,
+        "metrics": dict(res.metrics),
+        "options": {
+            "operators": opts.n_operators,
+            "load_operators": opts.n_load_operators,
+            "deadzones": opts.deadzones,
+            "rate_tau_s": opts.rate_tau_s,
+            "hidden": opts.hidden,
+            "train": opts.network_method,
+            "seed": opts.seed,
+        },
+        "selection": res.selection,
+        "seconds": res.seconds,
+    }
+    save_model(args.out, res.model, fit)
+    m = res.metrics
+    obj = {
+        "model": res.model.kind,
+        "out": str(args.out),
+        "n_operators": res.model.n_operators,
+        "metrics": dict(m),
+        "selection": res.selection,
+        "seconds": res.seconds,
+    }
+    text = (
+        f"identified {res.model.kind} ({res.model.n_operators} operators) on {m['n_samples']} samples "
+        f"in {res.seconds:.2f} s → {args.out}\n"
+        f"  fit: RMSE {m['rmse_um']:.4f} µm, mean |e| {m['mean_abs_um']:.4f} µm, "
+        f"max |e| {m['max_abs_um']:.4f} µm, NRMSE {m['nrmse_pct']:.3f} %"
+    )
+    if res.selection and "heldout_rmse_um" in res.selection:
+        sc = res.selection["heldout_rmse_um"]
+        text += "\n  chosen over " + ", ".join(f"{k}: {v:.4f} µm held out" for k, v in sc.items())
+    emit(args, obj, text)
+    return EXIT_OK
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from rtloop.identify.fit import score
+    from rtloop.identify.modelfile import load_model
+    from rtloop.telemetry.tables import read_traces
+
+    window = parse_window(args.window)
+    model = load_model(args.model)
+    traces = read_traces(args.data)
+    overall = score(model, traces, window)
+    per_file = [{"path": tr.source, **score(model, [tr], window)} for tr in traces]
+    obj: dict[str, Any] = {**overall, "model": model.kind, "files": per_file}
+    lines = [f"{args.model} ({model.kind}) on {overall['n_samples']} samples:"]
+    lines.append(f"  {'file':40s} {'mean |e| µm':>12s} {'RMSE µm':>10s} {'max |e| µm':>11s} {'NRMSE %':>8s}")
+    for row in per_file + ([{"path": "all", **overall}] if len(per_file) > 1 else []):
+        lines.append(
+            f"  {str(row['path'])[-40:]:40s} {row['mean_abs_um']:12.4f} {row['rmse_um']:10.4f} "
+            f"{row['max_abs_um']:11.4f} {row['nrmse_pct']:8.3f}"
+        )
+    emit(args, obj, "\n".join(lines))
+    return EXIT_OK
+
+
+def _add_identify(sub: Any) -> None:
+    from rtloop.identify.network import TRAIN_METHODS
+
+    p = sub.add_parser("identify", help="identify a hysteresis model (pi, rdpi, crpi) from measured data")
+    p.add_argument("data", nargs="+", help="CSV files (t_s, u_v, x_um[, f_n]) or native recordings")
+    p.add_argument(
+        "--model",
+        choices=["pi", "rdpi", "crpi"],
+        default=None,
+        help="model kind (default: the one that serves the data best; crpi needs a load column)",
+    )
+    p.add_argument("--operators", type=int, default=24, help="play operators in H1 (default 24)")
+    p.add_argument("--load-operators", type=int, default=8, help="play operators in H2 (crpi, default 8)")
+    p.add_argument(
+        "--deadzones",
+        type=int,
+        default=6,
+        help="breakpoints of the asymmetric output operator; 0 keeps the classical symmetric PI",
+    )
+    p.add_argument("--rate-tau-s", type=float, default=5e-4, help="rate-estimate low-pass time constant (s)")
+    p.add_argument("--hidden", type=int, default=8, help="hidden units of the coupling network (crpi)")
+    p.add_argument(
+        "--train",
+        choices=list(TRAIN_METHODS),
+        default="lbfgs",
+        help="coupling-network training: lbfgs (default) or sdbp (the paper's)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the network initialisation")
+    p.add_argument("--window", help="fit window T0:T1 in seconds")
+    p.add_argument("--out", required=True, help="model file to write (JSON)")
+    _add_json(p)
+    p.set_defaults(handler=_cmd_identify)
+
+    e = sub.add_parser("evaluate", help="score a model file on data (the paper's Table 1 metrics)")
+    e.add_argument("model", help="model file (JSON)")
+    e.add_argument("data", nargs="+", help="CSV files or native recordings")
+    e.add_argument("--window", help="score window T0:T1 in seconds (the model runs from each file's start)")
+    _add_json(e)
+    e.set_defaults(handler=_cmd_evaluate)
+
+
 # =========================================================================================== main
-COMMANDS: list[Callable[[Any], None]] = [_add_config]
+COMMANDS: list[Callable[[Any], None]] = [_add_config, _add_identify]
 
 
 def build_parser() -> argparse.ArgumentParser:

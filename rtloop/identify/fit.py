@@ -1,0 +1,427 @@
+"""Identification of the CRPI family from measured traces: (11), (12), SDBP / L-BFGS for Λ.
+
+Stages:
+
+1. thresholds by (11) (:func:`rtloop.identify.thresholds.thresholds`);
+2. the weights by bounded least squares (12). The H1 weights are solved for in cumulative form
+   W_i = Σ_{j≤i} w_j, so that "every W_i > 0" — the condition for the inverse (27)–(29) to exist — is a
+   simple lower bound. For the rate-dependent weights (3) the unknowns are W_i at the two ends of the
+   rate range seen in the data (W is linear in the rate, so positive at both ends means positive on the
+   whole range); the load branch H2 (8) and the offset are unbounded;
+3. the asymmetric output operator S (:mod:`rtloop.hysteresis.output`) by bounded nonlinear least squares
+   (trust-region reflective, analytic Jacobian) jointly with the weights, on a decimated subset of the
+   rows, started from stage 2;
+4. for the CRPI model, Λ (9) trained on the residual of stage 3 (L-BFGS by default, or SDBP).
+
+Every trace is simulated from its own start (operators virgin at the first sample) and only the samples
+inside the window enter the objective.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from rtloop.errors import BadInputError
+from rtloop.hysteresis import kernels as K
+from rtloop.hysteresis.coupling import CouplingNetwork
+from rtloop.hysteresis.model import MODEL_KINDS, HysteresisModel, ModelKind
+from rtloop.hysteresis.output import DeadZoneOutput
+from rtloop.hysteresis.pi import RateDependentPI
+from rtloop.identify.lsq import bounded_lsq
+from rtloop.identify.network import TrainMethod, train_coupling
+from rtloop.identify.thresholds import thresholds
+from rtloop.metrics import ErrorFigures, error_figures
+from rtloop.telemetry.tables import Trace
+
+FloatArray = NDArray[np.float64]
+Window = tuple[float, float]
+
+
+@dataclass
+class FitOptions:
+    """Identification settings. ``kind`` None chooses the model that serves the data best."""
+
+    kind: ModelKind | None = None
+    n_operators: int = 24
+    n_load_operators: int = 8
+    deadzones: int = 6
+    rate_tau_s: float = 5e-4
+    hidden: int = 8
+    network_method: TrainMethod = "lbfgs"
+    network_iterations: int = 400
+    seed: int = 0
+    max_refine_rows: int = 20_000
+    max_network_rows: int = 8_000
+
+
+@dataclass
+class FitResult:
+    """The identified model, its in-window fit figures, the data it was fitted on, the model choice."""
+
+    model: HysteresisModel
+    metrics: ErrorFigures
+    data: list[dict[str, Any]]
+    options: FitOptions
+    seconds: float
+    selection: dict[str, Any] | None = None
+    stages: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class _Design:
+    """One trace's precomputed operator outputs and rates, restricted to its window rows."""
+
+    trace: Trace
+    mask: NDArray[np.bool_]
+    Y1: FloatArray  # operator outputs in the window (rows × n1)
+    rate_u: FloatArray  # lagged filtered rate in the window
+    u: FloatArray
+    f: FloatArray
+    x: FloatArray
+    Y2: FloatArray | None = None
+    rate_f: FloatArray | None = None
+
+
+def _lagged(t: FloatArray, x: FloatArray, tau: float) -> FloatArray:
+    return K.lagged_rates(np.ascontiguousarray(t), np.ascontiguousarray(x), tau)
+
+
+def _rate_range(values: list[FloatArray]) -> tuple[float, float]:
+    lo = min(float(np.min(v)) for v in values)
+    hi = max(float(np.max(v)) for v in values)
+    span = hi - lo
+    if not span > 0:
+        return (lo - 1.0, hi + 1.0)
+    return (lo - 0.05 * span, hi + 0.05 * span)
+
+
+def _cumulative_columns(Y: FloatArray) -> FloatArray:
+    """D_i = Y_i − Y_{i+1} (Y_n ≡ 0), so Σ w_i Y_i = Σ W_i D_i with W the cumulative weights."""
+    D = Y.copy()
+    D[:, :-1] -= Y[:, 1:]
+    return D
+
+
+def _decimate(n: int, most: int) -> NDArray[np.intp]:
+    step = max(1, int(np.ceil(n / most)))
+    return np.arange(0, n, step)
+
+
+class _Problem:
+    """The stacked regression of every trace's window rows for one model structure."""
+
+    def __init__(
+        self,
+        designs: list[_Design],
+        kind: ModelKind,
+        ud_range: tuple[float, float],
+        fd_range: tuple[float, float],
+    ) -> None:
+        self.kind = kind
+        self.ud_lo, self.ud_hi = ud_range
+        self.fd_lo, self.fd_hi = fd_range
+        self.fd_scale = max(abs(self.fd_lo), abs(self.fd_hi), 1e-12)
+        g1, g2 = [], []
+        for d in designs:
+            D = _cumulative_columns(d.Y1)
+            if kind == "pi":
+                g1.append(D)
+            else:
+                lam = (np.clip(d.rate_u, self.ud_lo, self.ud_hi) - self.ud_lo) / (self.ud_hi - self.ud_lo)
+                g1.append(np.hstack([D * (1.0 - lam)[:, None], D * lam[:, None]]))
+            cols = [np.ones((d.x.size, 1))]
+            if kind == "crpi":
+                assert d.Y2 is not None and d.rate_f is not None
+                fd = np.clip(d.rate_f, self.fd_lo, self.fd_hi) / self.fd_scale
+                cols += [d.Y2, d.Y2 * fd[:, None]]
+            g2.append(np.hstack(cols))
+        self.G1 = np.vstack(g1)
+        self.G2 = np.vstack(g2)
+        self.x = np.concatenate([d.x for d in designs])
+        self.u = np.concatenate([d.u for d in designs])
+        self.f = np.concatenate([d.f for d in designs])
+        self.n1 = designs[0].Y1.shape[1]
+        self.p1 = self.G1.shape[1]
+        self.p2 = self.G2.shape[1]
+
+    def linear(self, eps: float, target: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Stage 2: bounded least squares (12) with S = identity, fitting ``target`` (µm)."""
+        A = np.hstack([self.G1, self.G2])
+        lower = np.r_[np.full(self.p1, eps), np.full(self.p2, -np.inf)]
+        upper = np.full(self.p1 + self.p2, np.inf)
+        # A tiny penalty on successive differences of W pins the weights of operators the data never
+        # moves (their columns are zero) to their neighbours instead of leaving them arbitrary.
+        blocks = 1 if self.kind == "pi" else 2
+        rows = []
+        for blk in range(blocks):
+            for i in range(1, self.n1):
+                row = np.zeros(self.p1 + self.p2)
+                row[blk * self.n1 + i] = 1.0
+                row[blk * self.n1 + i - 1] = -1.0
+                rows.append(row)
+        penalty = None
+        if rows:
+            energy = float(np.mean(np.einsum("ij,ij->j", self.G1, self.G1)))
+            penalty = np.sqrt(1e-9 * energy) * np.asarray(rows)
+        theta = bounded_lsq(A, target, lower, upper, penalty)
+        return theta[: self.p1], theta[self.p1 :]
+
+    def refine(
+        self,
+        theta1: FloatArray,
+        theta2: FloatArray,
+        deadzones: int,
+        eps: float,
+        most_rows: int,
+        target: FloatArray,
+    ) -> tuple[FloatArray, DeadZoneOutput, FloatArray]:
+        """Stage 3: S jointly with the weights by bounded nonlinear least squares."""
+        h_all = self.G1 @ theta1
+        beta = np.linspace(float(np.min(h_all)), float(np.max(h_all)), deadzones + 2)[1:-1]
+        beta = beta[np.abs(beta) > 1e-9 * (np.ptp(h_all) or 1.0)]
+        if beta.size == 0:
+            return theta1, DeadZoneOutput.identity(), theta2
+        M = beta.size
+        j0 = int(np.searchsorted(beta, 0.0, side="right"))  # the segment holding 0+: its slope is fixed at 1
+        free = np.array([j for j in range(M + 1) if j != j0])
+        rows = _decimate(self.x.size, most_rows)
+        G1, G2, x = self.G1[rows], self.G2[rows], target[rows]
+        p1 = self.p1
+
+        def unpack(th: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+            sig = np.ones(M + 1)
+            sig[free] = th[p1 : p1 + M]
+            return th[:p1], sig, th[p1 + M :]
+
+        def fun(th: FloatArray) -> FloatArray:
+            t1, sig, t2 = unpack(th)
+            h = G1 @ t1
+            return np.asarray(DeadZoneOutput(beta, sig).basis(h) @ sig + G2 @ t2 - x)
+
+        def jac(th: FloatArray) -> FloatArray:
+            t1, sig, _ = unpack(th)
+            h = G1 @ t1
+            phi = DeadZoneOutput(beta, sig).basis(h)
+            slope = sig[np.searchsorted(beta, h, side="right")]
+            return np.hstack([slope[:, None] * G1, phi[:, free], G2])
+
+        lower = np.r_[np.full(p1, eps), np.full(M, 0.05), np.full(self.p2, -np.inf)]
+        upper = np.r_[np.full(p1, np.inf), np.full(M, 20.0), np.full(self.p2, np.inf)]
+        th = np.clip(np.r_[theta1, np.ones(M), theta2], lower, upper)
+        cost = float(np.sum(fun(th) ** 2))
+        # Projected Gauss–Newton: each step is a bounded linear least-squares problem in the full
+        # parameter vector (S is piecewise linear, so the linearisation is exact within a segment);
+        # halve the step while it does not lower the cost.
+        for _ in range(40):
+            J = jac(th)
+            target = J @ th - fun(th)
+            proposal = bounded_lsq(J, target, lower, upper)
+            step = proposal - th
+            improved = False
+            for _half in range(12):
+                cand = th + step
+                c = float(np.sum(fun(cand) ** 2))
+                if c < cost:
+                    improved = True
+                    break
+                step *= 0.5
+            if not improved:
+                break
+            rel = (cost - c) / max(cost, 1e-300)
+            th, cost = cand, c
+            if rel < 1e-9:
+                break
+        t1, sig, t2 = unpack(th)
+        return t1, DeadZoneOutput(beta, sig), t2
+
+    def predict(self, theta1: FloatArray, S: DeadZoneOutput, theta2: FloatArray) -> FloatArray:
+        """S(H1) + H2 + offset on every row (µm)."""
+        h = self.G1 @ theta1
+        return np.asarray(S.basis(h) @ S.slopes + self.G2 @ theta2)
+
+
+def _h1_from_theta(
+    theta1: FloatArray, kind: ModelKind, r1: FloatArray, center: float, tau: float, ud: tuple[float, float]
+) -> RateDependentPI:
+    n = r1.size
+    if kind == "pi":
+        W = theta1
+        b = np.r_[W[0], np.diff(W)]
+        return RateDependentPI(r1, b, np.zeros(n), center, tau, ud)
+    P, Q = theta1[:n], theta1[n:]
+    lo, hi = ud
+    Kc = (Q - P) / (hi - lo)
+    Bc = P - Kc * lo
+    return RateDependentPI(r1, np.r_[Bc[0], np.diff(Bc)], np.r_[Kc[0], np.diff(Kc)], center, tau, ud)
+
+
+def _prepare(
+    traces: list[Trace], window: Window | None, opts: FitOptions, kind: ModelKind
+) -> tuple[
+    list[_Design], FloatArray, float, FloatArray | None, float, tuple[float, float], tuple[float, float]
+]:
+    u0 = float(traces[0].u_v[0])
+    all_u = np.concatenate([tr.u_v for tr in traces])
+    r1 = thresholds(all_u, opts.n_operators, u0)
+    r2: FloatArray | None = None
+    f0 = 0.0
+    if kind == "crpi":
+        f0 = float(traces[0].load()[0])
+        r2 = thresholds(np.concatenate([tr.load() for tr in traces]), opts.n_load_operators, f0)
+    designs: list[_Design] = []
+    rates_u, rates_f = [], []
+    for tr in traces:
+        mask = tr.window_mask(window)
+        Y1 = K.play_batch(r1, np.zeros(r1.size), np.ascontiguousarray(tr.u_v - u0))
+        ru = _lagged(tr.t_s, tr.u_v, opts.rate_tau_s)
+        rates_u.append(ru)
+        d = _Design(tr, mask, Y1[mask], ru[mask], tr.u_v[mask], tr.load()[mask], tr.x_um[mask])
+        if kind == "crpi":
+            assert r2 is not None
+            Y2 = K.play_batch(r2, np.zeros(r2.size), np.ascontiguousarray(tr.load() - f0))
+            rf = _lagged(tr.t_s, tr.load(), opts.rate_tau_s)
+            rates_f.append(rf)
+            d.Y2, d.rate_f = Y2[mask], rf[mask]
+        designs.append(d)
+    ud = _rate_range(rates_u)
+    fd = _rate_range(rates_f) if rates_f else (0.0, 0.0)
+    return designs, r1, u0, r2, f0, ud, fd
+
+
+def _fit_kind(
+    traces: list[Trace], window: Window | None, opts: FitOptions, kind: ModelKind, stages: dict[str, float]
+) -> HysteresisModel:
+    t0 = time.perf_counter()
+    designs, r1, u0, r2, f0, ud, fd = _prepare(traces, window, opts, kind)
+    prob = _Problem(designs, kind, ud, fd)
+    stages["operators_s"] = time.perf_counter() - t0
+    u_span = float(np.ptp(prob.u)) or 1.0
+    x_span = float(np.ptp(prob.x)) or 1.0
+    eps = 1e-4 * x_span / u_span  # the smallest cumulative slope the inverse will have to divide by
+    # With a coupling network the fit alternates: the linear part and S on x − Λ, then Λ on the residual
+    # (block coordinate descent on the joint objective), because H2's load operators and Λ can each
+    # explain part of the same cross-coupled motion.
+    rounds = 3 if (kind == "crpi" and opts.hidden > 0) else 1
+    target = prob.x
+    net: CouplingNetwork | None = None
+    S = DeadZoneOutput.identity()
+    for _round in range(rounds):
+        t0 = time.perf_counter()
+        theta1, theta2 = prob.linear(eps, target)
+        stages["least_squares_s"] = stages.get("least_squares_s", 0.0) + time.perf_counter() - t0
+        S = DeadZoneOutput.identity()
+        if opts.deadzones > 0:
+            t0 = time.perf_counter()
+            theta1, S, theta2 = prob.refine(theta1, theta2, opts.deadzones, eps, opts.max_refine_rows, target)
+            stages["output_operator_s"] = stages.get("output_operator_s", 0.0) + time.perf_counter() - t0
+        if rounds == 1:
+            break
+        t0 = time.perf_counter()
+        resid = prob.x - prob.predict(theta1, S, theta2)
+        rows = _decimate(resid.size, opts.max_network_rows)
+        net = train_coupling(
+            prob.u[rows],
+            prob.f[rows],
+            resid[rows],
+            opts.hidden,
+            opts.network_method,
+            opts.seed,
+            opts.network_iterations,
+            init=net,
+        )
+        target = prob.x - net(prob.u, prob.f)
+        stages["network_s"] = stages.get("network_s", 0.0) + time.perf_counter() - t0
+    h1 = _h1_from_theta(theta1, kind, r1, u0, opts.rate_tau_s, ud)
+    offset = float(theta2[0])
+    h2: RateDependentPI | None = None
+    if kind == "crpi":
+        assert r2 is not None
+        n2 = r2.size
+        c = theta2[1 : 1 + n2]
+        m = theta2[1 + n2 : 1 + 2 * n2] / prob.fd_scale
+        h2 = RateDependentPI(r2, c, m, f0, opts.rate_tau_s, fd)
+    model = HysteresisModel(kind, h1, S, h2, net, offset)
+    model.check_invertible()
+    return model
+
+
+def score(model: HysteresisModel, traces: list[Trace], window: Window | None) -> ErrorFigures:
+    """The model simulated over each trace from its start, scored on the window samples (pooled)."""
+    pred, meas = [], []
+    for tr in traces:
+        mask = tr.window_mask(window)
+        z = model.simulate(tr.t_s, tr.u_v, tr.f_n)
+        pred.append(z[mask])
+        meas.append(tr.x_um[mask])
+    return error_figures(np.concatenate(pred), np.concatenate(meas))
+
+
+def _split_window(traces: list[Trace], window: Window | None) -> tuple[Window, Window]:
+    t0 = window[0] if window else min(float(tr.t_s[0]) for tr in traces)
+    t1 = window[1] if window else max(float(tr.t_s[-1]) for tr in traces) + 1e-12
+    cut = t0 + 0.7 * (t1 - t0)
+    return (t0, cut), (cut, t1)
+
+
+def identify(
+    traces: list[Trace], window: Window | None = None, options: FitOptions | None = None
+) -> FitResult:
+    """Identify a CRPI-family model from ``traces`` on ``window`` (t0, t1) in s (None: everything).
+
+    With ``options.kind`` None the model is chosen: ``crpi`` when a trace carries a load, else the
+    better of ``pi`` and ``rdpi`` on the last 30 % of the window after fitting both on the first 70 %
+    (``rdpi`` must be at least 2 % better to earn its extra parameters).
+    """
+    opts = options or FitOptions()
+    if not traces:
+        raise BadInputError("identify", None, "no data given")
+    if opts.n_operators < 2:
+        raise BadInputError("identify", "--operators", f"expected at least 2, got {opts.n_operators}")
+    for tr in traces:
+        tr.window_mask(window)  # an empty window is bad input, named with its file
+    has_load = any(tr.has_load for tr in traces)
+    start = time.perf_counter()
+    kind = opts.kind
+    selection: dict[str, Any] | None = None
+    if kind == "crpi" and not has_load:
+        raise BadInputError(
+            traces[0].source, "f_n", "the crpi model needs a load column (f_n) with a non-zero load"
+        )
+    if kind is not None and kind not in MODEL_KINDS:
+        raise BadInputError("identify", "--model", f"expected one of {', '.join(MODEL_KINDS)}, got {kind!r}")
+    if kind is None:
+        if has_load:
+            kind = "crpi"
+            selection = {"chosen": "crpi", "reason": "the data carries a load column"}
+        else:
+            fit_w, val_w = _split_window(traces, window)
+            scores: dict[str, float] = {}
+            for cand in ("pi", "rdpi"):
+                m = _fit_kind(traces, fit_w, opts, cand, {})
+                scores[cand] = score(m, traces, val_w)["rmse_um"]
+            kind = "rdpi" if scores["rdpi"] < 0.98 * scores["pi"] else "pi"
+            selection = {
+                "chosen": kind,
+                "reason": "held-out RMSE on the last 30 % of the window after fitting on the first 70 %",
+                "heldout_rmse_um": scores,
+            }
+    stages: dict[str, float] = {}
+    model = _fit_kind(traces, window, opts, kind, stages)
+    metrics = score(model, traces, window)
+    data = []
+    for tr in traces:
+        mask = tr.window_mask(window)
+        data.append(
+            {
+                "path": tr.source,
+                "sha256": tr.digest(),
+                "window_s": [float(tr.t_s[mask][0]), float(tr.t_s[mask][-1])],
+                "n_samples": int(mask.sum()),
+            }
+        )
+    return FitResult(model, metrics, data, opts, time.perf_counter() - start, selection, stages)
