@@ -247,8 +247,216 @@ def _add_identify(sub: Any) -> None:
     e.set_defaults(handler=_cmd_evaluate)
 
 
+# =========================================================================================== simulate
+EXCITATIONS = ("sine", "multisine", "chirp", "triangle", "steps", "tv_sine")
+LOAD_KINDS = ("none", "constant", *EXCITATIONS)
+
+
+def _floats(option: str, text: str | None) -> list[float] | None:
+    """A comma-separated list of numbers given to ``option``; None when not given."""
+    if text is None:
+        return None
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise BadInputError(option, text, "expected comma-separated numbers, e.g. 1,5,20") from None
+
+
+def _signal_from_args(
+    args: argparse.Namespace, kind: str, prefix: str, duration_s: float
+) -> tuple[Any, dict[str, Any]]:
+    """The validated ``SignalConfig`` of ``--{prefix}excitation``-style options, and its fields."""
+    from pydantic import ValidationError
+
+    from sim_backends.config import SignalConfig
+
+    def opt(name: str) -> Any:
+        return getattr(args, prefix.replace("-", "_") + name)
+
+    fields: dict[str, Any] = {
+        "kind": kind,
+        "amplitude_v": opt("amplitude_v"),
+        "offset_v": opt("offset_v"),
+        "freq_hz": opt("freq_hz"),
+    }
+    if kind == "sine":
+        fields["phase_deg"] = opt("phase_deg")
+    if not prefix:
+        fields["ramp_s"] = args.ramp_s
+        fields["f1_hz"] = args.f1_hz
+        if args.sweep_s is not None:
+            fields["sweep_s"] = args.sweep_s
+        elif kind == "chirp":
+            fields["sweep_s"] = duration_s
+        freqs = _floats("--freqs-hz", args.freqs_hz)
+        fields["freqs_hz"] = freqs if freqs is not None else [1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0]
+        times = _floats("--times-s", args.times_s)
+        levels = _floats("--levels-v", args.levels_v)
+        if kind == "steps" and times is None and levels is None:
+            # a square wave between offset ± amplitude, one level every half period
+            dwell = 0.5 / fields["freq_hz"] if fields["freq_hz"] > 0 else duration_s
+            n = max(1, int(duration_s / dwell)) if dwell > 0 else 1
+            times = [dwell * (k + 1) for k in range(n)]
+            sign = [1.0 if k % 2 == 0 else -1.0 for k in range(n)]
+            levels = [fields["offset_v"] + sg * fields["amplitude_v"] for sg in sign]
+        fields["times_s"] = times or []
+        fields["levels_v"] = levels or []
+    elif kind == "steps":
+        raise BadInputError(
+            f"--{prefix}excitation", kind, "a load of steps needs [plant.load_actuator.signal]"
+        )
+    try:
+        return SignalConfig.model_validate(fields), fields
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        loc = [str(x) for x in first.get("loc", ())]
+        option = f"--{prefix}{loc[0].replace('_', '-')}" if loc else f"--{prefix}excitation"
+        msg = str(first.get("msg", "invalid value")).removeprefix("Value error, ")
+        msg = msg.replace("Input should be", "expected")
+        raise BadInputError(option, str(first.get("input", ""))[:40] or None, msg) from None
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    import numpy as np
+
+    from rtloop.config import load_rig
+    from rtloop.telemetry.recording import RecordingWriter
+    from rtloop.telemetry.tables import write_csv
+    from sim_backends.plant import Plant
+
+    if not (args.duration > 0 and math.isfinite(args.duration)):
+        raise BadInputError("--duration", str(args.duration), "expected a number of seconds > 0")
+    if not (args.rate_hz > 0 and math.isfinite(args.rate_hz)):
+        raise BadInputError("--rate-hz", str(args.rate_hz), "expected a sample rate > 0 (Hz)")
+    n = round(args.duration * args.rate_hz)
+    if n < 2:
+        raise BadInputError("--duration", str(args.duration), "expected at least 2 samples at --rate-hz")
+    if n > 50_000_000:
+        raise BadInputError("--duration", str(args.duration), f"{n} samples is too many (at most 5e7)")
+    excitation, _ = _signal_from_args(args, args.excitation, "", args.duration)
+    nyquist = 0.5 * args.rate_hz
+    if excitation.max_freq_hz() >= nyquist:
+        raise BadInputError(
+            "--rate-hz",
+            str(args.rate_hz),
+            f"expected more than twice the excitation's highest frequency ({excitation.max_freq_hz():g} Hz)",
+        )
+    overrides = list(args.overrides)
+    if args.load is not None:
+        if args.load == "none":
+            overrides.append("plant.load_actuator.enabled=false")
+        else:
+            _, load_fields = _signal_from_args(args, args.load, "load-", args.duration)
+            overrides.append("plant.load_actuator.enabled=true")
+            for key in ("kind", "amplitude_v", "offset_v", "freq_hz", "phase_deg"):
+                if key not in load_fields:
+                    continue
+                overrides.append(f"plant.load_actuator.signal.{key}={json.dumps(load_fields[key])}")
+    rig = load_rig(args.rig, overrides)
+    plant_cfg = rig.config.plant
+    plant = Plant(plant_cfg, rig.base_dir)
+    t = np.arange(n, dtype=float) / args.rate_hz
+    u = excitation.build().sample(t)
+    res = plant.simulate(t, u)
+    out = Path(args.out)
+    has_load = plant.has_load_sensor
+    columns = {"t_s": t, "u_v": u, "x_um": res["x_um"]}
+    if has_load:
+        columns["f_n"] = res["f_n"]
+    fmt = "csv" if out.suffix.lower() == ".csv" else "recording"
+    try:
+        if fmt == "csv":
+            write_csv(out, columns)
+        else:
+            header = {
+                "rig": rig.raw,
+                "rig_path": str(args.rig),
+                "model": None,
+                "period_s": 1.0 / args.rate_hz,
+                "meta": {
+                    "source": "rtloop simulate",
+                    "excitation": excitation.model_dump(),
+                    "seed": plant.seed,
+                },
+            }
+            cols = {**columns, "f_n": res["f_n"]}
+            with RecordingWriter(out, dict.fromkeys(cols, "<f8"), header) as rec:
+                block = 65536
+                for a in range(0, n, block):
+                    rec.write_block({k: v[a : a + block] for k, v in cols.items()})
+    except OSError as exc:
+        raise BadInputError(str(out), None, f"cannot write the output ({exc.strerror or exc})") from None
+    x = res["x_um"]
+    obj: dict[str, Any] = {
+        "ok": True,
+        "out": str(out),
+        "format": fmt,
+        "samples": n,
+        "duration_s": n / args.rate_hz,
+        "rate_hz": args.rate_hz,
+        "excitation": args.excitation,
+        "columns": list(columns) if fmt == "csv" else ["t_s", "u_v", "x_um", "f_n"],
+        "load": has_load,
+        "effects": plant_cfg.enabled_effects(),
+        "seed": plant.seed,
+        "x_min_um": float(np.min(x)),
+        "x_max_um": float(np.max(x)),
+        "f_min_n": float(np.min(res["f_n"])) if has_load else None,
+        "f_max_n": float(np.max(res["f_n"])) if has_load else None,
+    }
+    text = (
+        f"simulated {n} samples ({n / args.rate_hz:g} s at {args.rate_hz:g} Hz, {args.excitation}) → {out} "
+        f"({fmt})\n  x {obj['x_min_um']:.3f} … {obj['x_max_um']:.3f} µm"
+        + (f", F {obj['f_min_n']:.2f} … {obj['f_max_n']:.2f} N" if has_load else ", no load")
+        + f"\n  effects: {', '.join(obj['effects']) or 'none'}"
+    )
+    emit(args, obj, text)
+    return EXIT_OK
+
+
+def _add_simulate(sub: Any) -> None:
+    p = sub.add_parser(
+        "simulate",
+        help="record synthetic data from a rig's simulated plant (CSV or native recording)",
+        description="Drive the rig's [plant] with an excitation and record t_s, u_v, x_um (and f_n). "
+        "The reading at t[k] is taken before u[k] acts (the sampled-data loop of a real rig).",
+    )
+    p.add_argument("rig", help="rig file (TOML) whose [plant] to simulate")
+    p.add_argument("--excitation", required=True, choices=EXCITATIONS, help="excitation voltage waveform")
+    p.add_argument("--amplitude-v", type=float, default=50.0, help="amplitude (V, default 50)")
+    p.add_argument("--offset-v", type=float, default=50.0, help="offset (V, default 50: 0–100 V)")
+    p.add_argument("--freq-hz", type=float, default=5.0, help="frequency; start of a sweep (Hz, default 5)")
+    p.add_argument(
+        "--phase-deg",
+        type=float,
+        default=-90.0,
+        help="sine phase at t = 0 (deg; default −90: from the bottom)",
+    )
+    p.add_argument("--f1-hz", type=float, default=100.0, help="end frequency of chirp and tv_sine (Hz)")
+    p.add_argument("--sweep-s", type=float, default=None, help="chirp sweep / tv_sine period (s)")
+    p.add_argument("--freqs-hz", default=None, help="multisine frequencies, comma-separated (Hz)")
+    p.add_argument("--times-s", default=None, help="steps: switching times, comma-separated (s)")
+    p.add_argument("--levels-v", default=None, help="steps: levels after each time, comma-separated (V)")
+    p.add_argument("--ramp-s", type=float, default=0.0, help="raised-cosine fade-in (s)")
+    p.add_argument("--duration", type=float, required=True, help="length of the record (s)")
+    p.add_argument("--rate-hz", type=float, default=10000.0, help="sample rate (Hz, default 10000)")
+    p.add_argument(
+        "--load", choices=LOAD_KINDS, default=None, help="load actuator signal (default: the rig's)"
+    )
+    p.add_argument("--load-amplitude-v", type=float, default=50.0, help="load signal amplitude (V)")
+    p.add_argument("--load-offset-v", type=float, default=50.0, help="load signal offset (V)")
+    p.add_argument("--load-freq-hz", type=float, default=5.0, help="load signal frequency (Hz)")
+    p.add_argument("--load-phase-deg", type=float, default=-90.0, help="load sine phase at t = 0 (deg)")
+    p.add_argument("--out", required=True, help="output: .csv for CSV, any other name for a recording")
+    _add_set(p)
+    _add_json(p)
+    p.set_defaults(handler=_cmd_simulate)
+
+
 # =========================================================================================== main
-COMMANDS: list[Callable[[Any], None]] = [_add_config, _add_identify]
+COMMANDS: list[Callable[[Any], None]] = [_add_config, _add_identify, _add_simulate]
 
 
 def build_parser() -> argparse.ArgumentParser:

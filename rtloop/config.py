@@ -24,7 +24,7 @@ from drivers.base import DriverSettings
 from drivers.registry import UnknownDriverKind, available_kinds, driver_class
 from rtloop import signals
 from rtloop.errors import BadInputError
-from sim_backends.config import PlantConfig
+from sim_backends.config import HYSTERESIS_KINDS, PlantConfig
 
 
 class Section(BaseModel):
@@ -294,6 +294,8 @@ def format_validation_error(source: str, err: ValidationError, prefix: str = "")
     tags = {"sine", "multisine", "triangle", "steps", "tv_sine", "file"}
     if len(loc_parts) >= 2 and loc_parts[0] == "reference" and loc_parts[1] in tags:
         loc_parts.pop(1)
+    if len(loc_parts) >= 3 and loc_parts[:2] == ["plant", "hysteresis"] and loc_parts[2] in HYSTERESIS_KINDS:
+        loc_parts.pop(2)
     where = ".".join(([prefix] if prefix else []) + loc_parts) or None
     kind = first.get("type", "")
     msg = str(first.get("msg", "invalid value"))

@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, Any, Literal
 
+import numpy as np
 from pydantic import (
     BaseModel,
     ConfigDict,
@@ -52,8 +53,9 @@ class SignalConfig(_Params):
     """A voltage waveform (V) built from ``rtloop.signals``: the load actuator's command, and the
     excitation of ``rtloop simulate``.
 
-    ``constant``: ``offset_v``. ``sine``/``triangle``: ``offset_v ± amplitude_v`` at ``freq_hz``.
-    ``multisine``: ``amplitude_v`` per component at each of ``freqs_hz`` (Schroeder phases).
+    ``constant``: ``offset_v``. ``sine``/``triangle``: ``offset_v ± amplitude_v`` at ``freq_hz`` (a sine
+    starting at phase ``phase_deg``: −90 starts at the bottom without a jump). ``multisine``: equal
+    components at each of ``freqs_hz`` (Schroeder phases), scaled so the peak deviation is ``amplitude_v``.
     ``chirp``: linear sweep ``freq_hz`` → ``f1_hz`` over ``sweep_s``. ``tv_sine``: the paper's
     time-varying-frequency sine (Figs. 7(a), 9), frequency moving ``freq_hz`` → ``f1_hz`` → ``freq_hz`` every
     ``sweep_s``. ``steps``: ``levels_v[i]`` from ``times_s[i]`` on, ``offset_v`` before the first.
@@ -63,6 +65,7 @@ class SignalConfig(_Params):
     amplitude_v: float = Field(0.0, ge=0.0, le=1.0e4, description="amplitude (V)")
     offset_v: float = Field(0.0, ge=-1.0e4, le=1.0e4, description="offset (V)")
     freq_hz: float = Field(5.0, gt=0.0, le=1.0e6, description="frequency; start frequency of a sweep (Hz)")
+    phase_deg: float = Field(0.0, ge=-360.0, le=360.0, description="sine: phase at t = 0 (degrees)")
     f1_hz: float = Field(100.0, gt=0.0, le=1.0e6, description="end frequency of chirp/tv_sine (Hz)")
     sweep_s: float = Field(2.0, gt=0.0, description="chirp sweep length / tv_sine period (s)")
     freqs_hz: list[Annotated[float, Field(gt=0.0, le=1.0e6)]] = Field(
@@ -89,11 +92,17 @@ class SignalConfig(_Params):
         if k == "constant":
             return signals.Steps([0.0], [self.offset_v], self.offset_v)
         if k == "sine":
-            return signals.Sine(self.amplitude_v, self.freq_hz, self.offset_v, ramp_s=self.ramp_s)
+            phase = math.radians(self.phase_deg)
+            return signals.Sine(self.amplitude_v, self.freq_hz, self.offset_v, phase, ramp_s=self.ramp_s)
         if k == "triangle":
             return signals.Triangle(self.amplitude_v, self.freq_hz, self.offset_v, ramp_s=self.ramp_s)
         if k == "multisine":
-            amps = [self.amplitude_v] * len(self.freqs_hz)
+            unit = signals.MultiSine([1.0] * len(self.freqs_hz), self.freqs_hz)
+            # the peak of the unit-amplitude sum over two periods of the lowest frequency, finely sampled
+            f_lo, f_hi = min(self.freqs_hz), max(self.freqs_hz)
+            n = int(min(2e6, max(1000.0, 40.0 * f_hi / f_lo)))
+            peak = float(np.max(np.abs(unit.sample(np.linspace(0.0, 2.0 / f_lo, n)))))
+            amps = [self.amplitude_v / peak] * len(self.freqs_hz)
             return signals.MultiSine(amps, self.freqs_hz, self.offset_v, ramp_s=self.ramp_s)
         if k == "chirp":
             return signals.Chirp(
@@ -191,7 +200,7 @@ class CrpiParams(_Params):
     kind: Literal["crpi"] = "crpi"
     model: str | None = Field(None, description="hysteresis model file (JSON), relative to the rig file")
     parameters: dict[str, Any] | None = Field(
-        None, description="inline model: the 'model' object of a model file (kind and parameters)"
+        None, description="inline model: the 'params' object of a model file (kind, h1, output, ...)"
     )
 
     @model_validator(mode="after")
@@ -206,6 +215,9 @@ def _hysteresis_tag(v: Any) -> str:
     kind = v.get("kind", "bouc_wen") if isinstance(v, dict) else getattr(v, "kind", "bouc_wen")
     return str(kind)
 
+
+HYSTERESIS_KINDS: tuple[str, ...] = ("bouc_wen", "crpi")
+"""The tags of the hysteresis families (dropped from error locations: ``plant.hysteresis.<field>``)."""
 
 HysteresisParams = Annotated[
     Annotated[BoucWenParams, Tag("bouc_wen")] | Annotated[CrpiParams, Tag("crpi")],

@@ -5,8 +5,11 @@ Two structurally different families (``[plant.hysteresis] kind``):
 - ``bouc_wen`` (default rig): z_u = d·u + d₂·u² − h, ḣ = α·d·u̇ − β·|u̇|·h − γ·u̇·|h|, integrated exactly for
   the voltage travelled in each internal step (while the signs of u̇ and h hold, h follows
   h∞ + (h₀ − h∞)·e^(−λ·|Δu|) with λ = β ± γ, split where h crosses zero), so it is exact for any step size;
-- ``crpi``: the paper's CRPI model (1)–(10) from ``rtloop.hysteresis`` (a model file or inline parameters),
-  stepped by its own kernel.
+- ``crpi``: the paper's CRPI family (1)–(10) from ``rtloop.hysteresis`` (a model file or inline
+  parameters), stepped by its own kernel ``crpi_step`` once per internal step with dt = h. Its rate
+  estimate (a filtered backward difference) then sees the stack voltage as the amplifier delivers it: a
+  staircase at the loop's rate unless ``amplifier_lowpass`` smooths it; the model's ``rate_tau_s``
+  averages the staircase's rate over the tick.
 
 Two effects act here, the same way for either family (``sim_backends.config`` has their equations):
 ``rate_dependence`` (a rate-weighted play operator widening the loop with |u̇|) and ``load_coupling``
@@ -14,17 +17,23 @@ Two effects act here, the same way for either family (``sim_backends.config`` ha
 of the previous step (the mechanics closes the loop through F one internal step later).
 
 Parameters P (``NP`` from ``p0``): family, d, d₂, α·d, β, γ, rate on, c (µm per V/s), r (V), filter
-factor, 1/h, load on, g (1/N), c (µm/N), r (N). State S (``NS`` from ``s0``): h, previous u, rate play
+factor, 1/h, load on, g (1/N), c (µm/N), r (N), h. A CRPI model's own packed arrays (``model.pack()``)
+are passed beside P and S. State S (``NS`` from ``s0``): h, previous u, rate play
 output, filtered |u̇|, load play output, load at reset, z_u, z.
 """
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numba
 import numpy as np
 
+from rtloop.errors import BadInputError
+from rtloop.hysteresis import HysteresisError, HysteresisModel
+from rtloop.hysteresis.kernels import crpi_step
+from rtloop.identify.modelfile import load_model
 from sim_backends.config import (
     BoucWenParams,
     CrpiParams,
@@ -86,16 +95,20 @@ def play(y: float, x: float, r: float) -> float:
 
 
 @numba.njit(cache=True)
-def hyst_reset(p: FloatArray, p0: int, s: FloatArray, s0: int, u_v: float, f_n: float) -> float:
-    """Virgin state at voltage ``u_v`` and load ``f_n``; returns z (µm)."""
+def hyst_reset(
+    p: FloatArray, p0: int, s: FloatArray, s0: int, cp: FloatArray, cs: FloatArray, u_v: float, f_n: float
+) -> float:
+    """Virgin state at voltage ``u_v`` and load ``f_n`` (a CRPI state ``cs`` must be virgin already);
+    returns z (µm)."""
     s[s0] = 0.0
     s[s0 + 1] = u_v
     s[s0 + 2] = u_v
     s[s0 + 3] = 0.0
     s[s0 + 4] = f_n
     s[s0 + 5] = f_n
-    zu = 0.0
-    if p[p0] == KIND_BOUC_WEN:
+    if p[p0] == KIND_CRPI:
+        zu = crpi_step(cp, cs.copy(), u_v, f_n, 0.0)  # the virgin model's value, without committing
+    else:
         zu = p[p0 + 1] * u_v + p[p0 + 2] * u_v * u_v
     z = zu
     if p[p0 + 11] != 0.0:
@@ -111,15 +124,21 @@ def hyst_substep(
     p0: int,
     s: FloatArray,
     s0: int,
+    cp: FloatArray,
+    cs: FloatArray,
     u_v: float,
     f_n: float,
 ) -> float:
-    """One internal step to stack voltage ``u_v`` under load ``f_n``; returns z (µm)."""
+    """One internal step to stack voltage ``u_v`` under load ``f_n``; returns z (µm). ``cp``, ``cs``: the
+    packed CRPI model (empty for Bouc–Wen)."""
     du = u_v - s[s0 + 1]
     s[s0 + 1] = u_v
-    h = bouc_wen_h(s[s0], du, p[p0 + 3], p[p0 + 4], p[p0 + 5])
-    s[s0] = h
-    zu = p[p0 + 1] * u_v + p[p0 + 2] * u_v * u_v - h
+    if p[p0] == KIND_CRPI:
+        zu = crpi_step(cp, cs, u_v, f_n, p[p0 + 15])
+    else:
+        h = bouc_wen_h(s[s0], du, p[p0 + 3], p[p0 + 4], p[p0 + 5])
+        s[s0] = h
+        zu = p[p0 + 1] * u_v + p[p0 + 2] * u_v * u_v - h
     s[s0 + 6] = zu
     return hyst_effects(p, p0, s, s0, zu, u_v, du, f_n)
 
@@ -147,26 +166,52 @@ def hyst_effects(
 
 
 @numba.njit(cache=True)
-def _hyst_advance(p: FloatArray, s: FloatArray, u_v: float, f_n: float, n: int) -> float:
+def _hyst_advance(
+    p: FloatArray, s: FloatArray, cp: FloatArray, cs: FloatArray, u_v: float, f_n: float, n: int
+) -> float:
     for _ in range(n):
-        hyst_substep(p, 0, s, 0, u_v, f_n)
+        hyst_substep(p, 0, s, 0, cp, cs, u_v, f_n)
     return s[7]
 
 
 @numba.njit(cache=True)
 def _hyst_run(
-    p: FloatArray, s: FloatArray, u_v: FloatArray, f_n: FloatArray, counts: IntArray, out: FloatArray
+    p: FloatArray,
+    s: FloatArray,
+    cp: FloatArray,
+    cs: FloatArray,
+    u_v: FloatArray,
+    f_n: FloatArray,
+    counts: IntArray,
+    out: FloatArray,
 ) -> None:
     out[0] = s[7]
     for j in range(1, u_v.shape[0]):
         for _ in range(counts[j - 1]):
-            hyst_substep(p, 0, s, 0, u_v[j - 1], f_n[j - 1])
+            hyst_substep(p, 0, s, 0, cp, cs, u_v[j - 1], f_n[j - 1])
         out[j] = s[7]
+
+
+def load_crpi(params: CrpiParams, base_dir: Path) -> HysteresisModel:
+    """The CRPI-family model a ``[plant.hysteresis]`` section names: its model file (relative to
+    ``base_dir``) or its inline parameters. Bad input is a BadInputError naming the file or the field."""
+    if params.model is not None:
+        path = Path(params.model).expanduser()
+        return load_model(path if path.is_absolute() else base_dir / path)
+    try:
+        return HysteresisModel.from_dict(dict(params.parameters or {}))
+    except KeyError as exc:
+        raise BadInputError(
+            "[plant]", f"plant.hysteresis.parameters.{exc.args[0]}", "required field is missing"
+        ) from None
+    except (TypeError, ValueError, HysteresisError) as exc:
+        raise BadInputError("[plant]", "plant.hysteresis.parameters", f"invalid model ({exc})") from None
 
 
 class Hysteresis:
     """The hysteresis block on its own (streaming ``step``, batch ``simulate``) and its packing into the
-    fused plant kernel."""
+    fused plant kernel. For the CRPI family, ``crpi_params`` and :meth:`crpi_state` are the model's packed
+    arrays, which the plant keeps next to its own."""
 
     NP = NP
     NS = NS
@@ -177,11 +222,15 @@ class Hysteresis:
         rate: RateDependenceParams,
         load: LoadCouplingParams,
         internal_step_s: float,
+        base_dir: Path | None = None,
     ) -> None:
         self.family, self.rate, self.load = family, rate, load
         self.h_s = float(internal_step_s)
-        if not isinstance(family, BoucWenParams):
-            raise ValueError("the CRPI family needs rtloop.hysteresis (not yet available on this branch)")
+        self.model: HysteresisModel | None = None
+        if isinstance(family, CrpiParams):
+            self.model = load_crpi(family, Path.cwd() if base_dir is None else Path(base_dir))
+        self.crpi_params, cs = self.model.pack() if self.model is not None else (np.zeros(0), np.zeros(0))
+        self._cs = cs
         self._p = np.zeros(NP)
         self.pack(self._p, 0)
         self._s = np.zeros(NS)
@@ -189,9 +238,15 @@ class Hysteresis:
         self.reset()
 
     @classmethod
-    def from_config(cls, config: PlantConfig) -> Hysteresis:
-        """The hysteresis block of a ``[plant]`` section."""
-        return cls(config.hysteresis, config.rate_dependence, config.load_coupling, config.internal_step_s)
+    def from_config(cls, config: PlantConfig, base_dir: Path | None = None) -> Hysteresis:
+        """The hysteresis block of a ``[plant]`` section (model files relative to ``base_dir``)."""
+        return cls(
+            config.hysteresis, config.rate_dependence, config.load_coupling, config.internal_step_s, base_dir
+        )
+
+    def crpi_state(self) -> FloatArray:
+        """A virgin packed state of the CRPI model (empty for Bouc–Wen)."""
+        return self.model.pack()[1] if self.model is not None else np.zeros(0)
 
     def pack(self, p: FloatArray, p0: int) -> None:
         """Write the parameters into ``p[p0 : p0 + NP]``."""
@@ -221,7 +276,8 @@ class Hysteresis:
 
     def reset(self, u_v: float = 0.0, f_n: float = 0.0) -> None:
         """Virgin state at ``u_v`` and ``f_n``, time 0."""
-        hyst_reset(self._p, 0, self._s, 0, float(u_v), float(f_n))
+        self._cs = self.crpi_state()
+        hyst_reset(self._p, 0, self._s, 0, self.crpi_params, self._cs, float(u_v), float(f_n))
         self._clock.reset()
 
     @property
@@ -231,13 +287,15 @@ class Hysteresis:
 
     def step(self, u_v: float, dt_s: float, f_n: float = 0.0) -> float:
         """Advance ``dt_s`` with ``u_v`` (V) and ``f_n`` (N) held; z at the end (µm)."""
-        return float(_hyst_advance(self._p, self._s, float(u_v), float(f_n), self._clock.advance(dt_s)))
+        n = self._clock.advance(dt_s)
+        return float(_hyst_advance(self._p, self._s, self.crpi_params, self._cs, float(u_v), float(f_n), n))
 
     def simulate(self, t_s: FloatArray, u_v: FloatArray, f_n: FloatArray | None = None) -> FloatArray:
-        """z at each t from the virgin state (inputs held from t[k] to t[k+1]) (µm)."""
+        """z at each t from the virgin state at 0 V (inputs held from t[k] to t[k+1]) (µm)."""
         t, u = check_signal(t_s, u_v)
         f = np.zeros_like(t) if f_n is None else check_signal(t, f_n)[1]
         self.reset(0.0, float(f[0]))
         out = np.empty_like(t)
-        _hyst_run(self._p, self._s, u, f, substep_counts(np.diff(t), 1.0 / self.h_s), out)
+        counts = substep_counts(np.diff(t), 1.0 / self.h_s)
+        _hyst_run(self._p, self._s, self.crpi_params, self._cs, u, f, counts, out)
         return out

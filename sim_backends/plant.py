@@ -36,6 +36,8 @@ P_H = 0  # internal step h (s)
 P_INV_H = 1  # 1/h
 P_NOISE_OFF = 2  # where the noise chunk starts in S
 P_NOISE_LEN = 3  # its length
+P_CP_OFF, P_CP_LEN = 4, 5  # a CRPI model's packed parameters in P (empty for Bouc–Wen)
+P_CS_OFF, P_CS_LEN = 6, 7  # and its packed state in S
 P_AMP = 8
 P_HYS = P_AMP + amp.NP
 P_CRP = P_HYS + hys.NP
@@ -60,6 +62,14 @@ MODE_NONE, MODE_ACTUATOR, MODE_REPLAY = 0, 1, 2
 
 
 @numba.njit(cache=True)
+def _crpi_arrays(p: FloatArray, s: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Views of the CRPI model's packed parameters and state (empty for Bouc–Wen); no allocation."""
+    a, n = int(p[P_CP_OFF]), int(p[P_CP_LEN])
+    b, m = int(p[P_CS_OFF]), int(p[P_CS_LEN])
+    return p[a : a + n], s[b : b + m]
+
+
+@numba.njit(cache=True)
 def _run_substeps(p: FloatArray, s: FloatArray, u_v: float, q_n: float) -> bool:
     """Run the internal steps the requested time has reached; False when the noise chunk runs out first
     (the state is consistent: call again after a refill)."""
@@ -68,13 +78,14 @@ def _run_substeps(p: FloatArray, s: FloatArray, u_v: float, q_n: float) -> bool:
     k = int(s[S_NOISE_IDX])
     noff = int(p[P_NOISE_OFF])
     nlen = int(p[P_NOISE_LEN])
+    cp, cs = _crpi_arrays(p, s)
     ok = True
     while done < target:
         if k + sen.NOISE_PER_STEP > nlen:
             ok = False
             break
         us = amp.amp_substep(p, P_AMP, s, S_AMP, u_v)
-        z = hys.hyst_substep(p, P_HYS, s, S_HYS, us, s[S_MEC + 2])
+        z = hys.hyst_substep(p, P_HYS, s, S_HYS, cp, cs, us, s[S_MEC + 2])
         zc = crp.creep_substep(p, P_CRP, s, S_CRP, z)
         x = mec.mech_substep(p, P_MEC, s, S_MEC, zc, q_n)
         sen.sensor_substep(p, P_SEN, s, S_SEN, x, s[S_MEC + 2], s[noff + k], s[noff + k + 1])
@@ -124,15 +135,17 @@ def plant_run(
 
 @numba.njit(cache=True)
 def plant_reset(p: FloatArray, s: FloatArray, q_n: float) -> None:
-    """At rest at 0 V commanded with the x-independent load ``q_n``: every block in equilibrium."""
+    """At rest at 0 V commanded with the x-independent load ``q_n``: every block in equilibrium (a CRPI
+    model's state in S must be virgin already)."""
     s[S_T] = 0.0
     s[S_DONE] = 0.0
     s[S_NOISE_IDX] = 0.0
     s[S_PENDING] = 0.0
     us = amp.amp_reset(p, P_AMP, s, S_AMP, 0.0)
+    cp, cs = _crpi_arrays(p, s)
     f = q_n
     for _ in range(2):  # the load depends on x, x on z, z (load coupling) on the load: settle twice
-        z = hys.hyst_reset(p, P_HYS, s, S_HYS, us, f)
+        z = hys.hyst_reset(p, P_HYS, s, S_HYS, cp, cs, us, f)
         zc = crp.creep_reset(p, P_CRP, s, S_CRP, z)
         mec.mech_reset(p, P_MEC, s, S_MEC, zc, q_n)
         f = s[S_MEC + 2]
@@ -148,7 +161,7 @@ class Plant:
         self.seed = config.seed if seed is None else int(seed)
         h = config.internal_step_s
         self.amplifier = amp.Amplifier.from_config(config)
-        self.hysteresis = hys.Hysteresis.from_config(config)
+        self.hysteresis = hys.Hysteresis.from_config(config, self.base_dir)
         self.creep = crp.Creep.from_config(config)
         self.mechanics = mec.Mechanics.from_config(config)
         self.sensor = sen.Sensor.from_config(config, self.seed)
@@ -158,7 +171,9 @@ class Plant:
         self._default_mode = MODE_ACTUATOR if la.enabled else MODE_NONE
 
         self._noise = sen.NoiseBuffer(self.seed)
-        p = np.zeros(P_END)
+        cp = self.hysteresis.crpi_params
+        self._crpi_s0 = self.hysteresis.crpi_state()
+        p = np.zeros(P_END + cp.size)
         p[P_H] = h
         p[P_INV_H] = 1.0 / h
         self.amplifier.pack(p, P_AMP)
@@ -166,11 +181,16 @@ class Plant:
         self.creep.pack(p, P_CRP)
         self.mechanics.pack(p, P_MEC)
         self.sensor.pack(p, P_SEN)
-        noise_off = S_SEN + self.sensor.ns
+        p[P_END:] = cp
+        p[P_CP_OFF], p[P_CP_LEN] = P_END, cp.size
+        cs_off = S_SEN + self.sensor.ns
+        noise_off = cs_off + self._crpi_s0.size
+        p[P_CS_OFF], p[P_CS_LEN] = cs_off, self._crpi_s0.size
         p[P_NOISE_OFF] = noise_off
         p[P_NOISE_LEN] = self._noise.n
         self._p = p
         self._s = np.zeros(noise_off + self._noise.n)
+        self._cs_off = cs_off
         self._noise_off = noise_off
         self._mode = -1
         self.reset()
@@ -199,6 +219,7 @@ class Plant:
             self._set_mode(MODE_REPLAY)
             q0 = float(load_n)
         self._noise.reset(self._s, self._noise_off)
+        self._s[self._cs_off : self._cs_off + self._crpi_s0.size] = self._crpi_s0
         plant_reset(self._p, self._s, q0)
 
     def step(self, u_v: float, dt_s: float, load_n: float | None = None) -> None:
