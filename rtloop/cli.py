@@ -310,10 +310,14 @@ def _signal_from_args(
     except ValidationError as exc:
         first = exc.errors()[0]
         loc = [str(x) for x in first.get("loc", ())]
-        option = f"--{prefix}{loc[0].replace('_', '-')}" if loc else f"--{prefix}excitation"
         msg = str(first.get("msg", "invalid value")).removeprefix("Value error, ")
         msg = msg.replace("Input should be", "expected")
-        raise BadInputError(option, str(first.get("input", ""))[:40] or None, msg) from None
+        if not loc:  # a check across fields: name the first field its message mentions
+            loc = [k for k in sorted(fields, key=msg.find) if k in msg][:1]
+        option = f"--{prefix}{loc[0].replace('_', '-')}" if loc else f"--{prefix}excitation"
+        got = first.get("input")
+        shown = None if isinstance(got, dict | list) or got is None else str(got)
+        raise BadInputError(option, shown, msg) from None
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
@@ -324,7 +328,6 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from rtloop.config import load_rig
     from rtloop.telemetry.recording import RecordingWriter
     from rtloop.telemetry.tables import write_csv
-    from sim_backends.plant import Plant
 
     if not (args.duration > 0 and math.isfinite(args.duration)):
         raise BadInputError("--duration", str(args.duration), "expected a number of seconds > 0")
@@ -356,6 +359,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
                 overrides.append(f"plant.load_actuator.signal.{key}={json.dumps(load_fields[key])}")
     rig = load_rig(args.rig, overrides)
     plant_cfg = rig.config.plant
+    from sim_backends.plant import Plant  # numba: only once the arguments are good
+
     plant = Plant(plant_cfg, rig.base_dir)
     t = np.arange(n, dtype=float) / args.rate_hz
     u = excitation.build().sample(t)

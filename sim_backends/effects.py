@@ -153,9 +153,10 @@ def _amplifier_lowpass(rng: np.random.Generator) -> dict[str, float]:
 
 def _amplifier_slew(rng: np.random.Generator) -> dict[str, float]:
     return {
-        # 30–200 mA into 3–10 µF: 3–70 kV/s, which bites on 50 V sines above ~10–200 Hz and on steps
-        "current_max_a": _log_uniform(rng, 0.03, 0.2),
-        "capacitance_uf": float(rng.uniform(3.0, 10.0)),
+        # 20–100 mA into 4–8 µF: 2.5–25 kV/s, which bites on steps and on the paper's 50 V sines from
+        # 8–80 Hz up (peak rate 2π·f·50 V)
+        "current_max_a": _log_uniform(rng, 0.02, 0.1),
+        "capacitance_uf": float(rng.uniform(4.0, 8.0)),
     }
 
 

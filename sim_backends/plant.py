@@ -272,6 +272,11 @@ class Plant:
         return float(self._s[S_T])
 
     @property
+    def internal_steps(self) -> int:
+        """Internal steps run since reset (all that fit into ``t_s``)."""
+        return int(self._s[S_DONE])
+
+    @property
     def saturated(self) -> bool:
         """The displacement reading is at the end of the converter's range."""
         return bool(self._s[S_SEN + 4] != 0.0)
