@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
 from sim_backends.config import (
@@ -23,13 +22,21 @@ from sim_backends.config import (
     AmplifierSlewParams,
     PlantConfig,
 )
-from sim_backends.discrete import FloatArray, IntArray, SubStepClock, check_signal, substep_counts, zoh
+from sim_backends.discrete import (
+    FloatArray,
+    IntArray,
+    SubStepClock,
+    check_signal,
+    kernel,
+    substep_counts,
+    zoh,
+)
 
 NP = 12
 NS = 3
 
 
-@numba.njit(cache=True)
+@kernel
 def amp_target(p: FloatArray, p0: int, u_v: float) -> float:
     """gain_ratio · u clamped to the rails (V); a nan command is taken as 0 V."""
     v = p[p0] * u_v if u_v == u_v else 0.0
@@ -40,7 +47,7 @@ def amp_target(p: FloatArray, p0: int, u_v: float) -> float:
     return v
 
 
-@numba.njit(cache=True)
+@kernel
 def amp_reset(p: FloatArray, p0: int, s: FloatArray, s0: int, u_v: float) -> float:
     """At rest with ``u_v`` applied for ever; returns the stack voltage (V)."""
     v = amp_target(p, p0, u_v)
@@ -50,7 +57,7 @@ def amp_reset(p: FloatArray, p0: int, s: FloatArray, s0: int, u_v: float) -> flo
     return v
 
 
-@numba.njit(cache=True)
+@kernel
 def amp_substep(p: FloatArray, p0: int, s: FloatArray, s0: int, u_v: float) -> float:
     """One internal step with ``u_v`` held; returns the stack voltage at its end (V)."""
     v = amp_target(p, p0, u_v)
@@ -77,14 +84,14 @@ def amp_substep(p: FloatArray, p0: int, s: FloatArray, s0: int, u_v: float) -> f
     return v
 
 
-@numba.njit(cache=True)
+@kernel
 def _amp_advance(p: FloatArray, s: FloatArray, u_v: float, n: int) -> float:
     for _ in range(n):
         amp_substep(p, 0, s, 0, u_v)
     return s[2]
 
 
-@numba.njit(cache=True)
+@kernel
 def _amp_run(p: FloatArray, s: FloatArray, u_v: FloatArray, counts: IntArray, out: FloatArray) -> None:
     out[0] = s[2]
     for j in range(1, u_v.shape[0]):

@@ -15,18 +15,17 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
 from sim_backends.config import CreepParams, PlantConfig, ThermalDriftParams
-from sim_backends.discrete import FloatArray, IntArray, SubStepClock, check_signal, substep_counts
+from sim_backends.discrete import FloatArray, IntArray, SubStepClock, check_signal, kernel, substep_counts
 
 MAX_MODES = 8
 NP = 2 + 2 * MAX_MODES + 3
 NS = MAX_MODES + 1
 
 
-@numba.njit(cache=True)
+@kernel
 def creep_reset(p: FloatArray, p0: int, s: FloatArray, s0: int, z_um: float) -> float:
     """At rest with strain ``z_um`` held for ever, no drift yet; returns z_c (µm)."""
     zc = z_um
@@ -39,7 +38,7 @@ def creep_reset(p: FloatArray, p0: int, s: FloatArray, s0: int, z_um: float) -> 
     return zc
 
 
-@numba.njit(cache=True)
+@kernel
 def creep_substep(p: FloatArray, p0: int, s: FloatArray, s0: int, z_um: float) -> float:
     """One internal step with strain ``z_um`` held; returns z_c (µm)."""
     zc = z_um
@@ -59,14 +58,14 @@ def creep_substep(p: FloatArray, p0: int, s: FloatArray, s0: int, z_um: float) -
     return zc
 
 
-@numba.njit(cache=True)
+@kernel
 def _creep_advance(p: FloatArray, s: FloatArray, z_um: float, zc_um: float, n: int) -> float:
     for _ in range(n):
         zc_um = creep_substep(p, 0, s, 0, z_um)
     return zc_um
 
 
-@numba.njit(cache=True)
+@kernel
 def _creep_run(p: FloatArray, s: FloatArray, z: FloatArray, counts: IntArray, out: FloatArray) -> None:
     out[0] = creep_reset(p, 0, s, 0, 0.0)
     for j in range(1, z.shape[0]):

@@ -9,6 +9,8 @@ keeping the fractional remainder, so the plant's time is exact on average for an
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import Any, TypeVar, cast
 
 import numba
 import numpy as np
@@ -17,6 +19,25 @@ from scipy.signal import cont2discrete
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
+
+Fn = TypeVar("Fn", bound=Callable[..., Any])
+
+
+def kernel(fn: Fn) -> Fn:
+    """``@numba.njit(cache=True)`` for the plant's per-step kernels, compiled without NRT reference
+    counting (``_nrt=False``).
+
+    Why: numba increments and decrements the reference count of every array passed to a non-inlined
+    njit call, atomically; with the blocks' step functions taking the flat P and S arrays that costs
+    ~22 ns per call on this machine (a tick runs ~6 calls × 50 internal steps), against ~1 ns without.
+    These kernels never allocate, so they need no NRT; functions that allocate (``substep_counts``,
+    ``hyst_reset``) keep it, and may be called from here.
+    """
+    return cast(Fn, numba.njit(**_KERNEL_OPTIONS)(fn))
+
+
+_KERNEL_OPTIONS: dict[str, Any] = {"cache": True, "_nrt": False}
+
 
 _STEP_TOL = 1e-6
 """A requested time within 1e-6 h of a step boundary counts as reaching it (rounding of t/h)."""

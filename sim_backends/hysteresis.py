@@ -27,7 +27,6 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import numba
 import numpy as np
 
 from rtloop.errors import BadInputError
@@ -41,7 +40,7 @@ from sim_backends.config import (
     PlantConfig,
     RateDependenceParams,
 )
-from sim_backends.discrete import FloatArray, IntArray, SubStepClock, check_signal, substep_counts
+from sim_backends.discrete import FloatArray, IntArray, SubStepClock, check_signal, kernel, substep_counts
 
 NP = 16
 NS = 8
@@ -50,7 +49,7 @@ KIND_BOUC_WEN = 0.0
 KIND_CRPI = 1.0
 
 
-@numba.njit(cache=True)
+@kernel
 def bouc_wen_h(h: float, du: float, ad: float, beta: float, gamma: float) -> float:
     """The Bouc–Wen variable h after the voltage moves by ``du`` (exact for n = 1, monotonic step).
 
@@ -82,7 +81,7 @@ def bouc_wen_h(h: float, du: float, ad: float, beta: float, gamma: float) -> flo
     return hinf + (h - hinf) * math.exp(-lam * p)
 
 
-@numba.njit(cache=True)
+@kernel
 def play(y: float, x: float, r: float) -> float:
     """The play (backlash) operator (1): max(x − r, min(x + r, y))."""
     lo = x - r
@@ -94,12 +93,20 @@ def play(y: float, x: float, r: float) -> float:
     return y
 
 
-@numba.njit(cache=True)
+@kernel
 def hyst_reset(
-    p: FloatArray, p0: int, s: FloatArray, s0: int, cp: FloatArray, cs: FloatArray, u_v: float, f_n: float
+    p: FloatArray,
+    p0: int,
+    s: FloatArray,
+    s0: int,
+    cp: FloatArray,
+    cs: FloatArray,
+    scratch: FloatArray,
+    u_v: float,
+    f_n: float,
 ) -> float:
-    """Virgin state at voltage ``u_v`` and load ``f_n`` (a CRPI state ``cs`` must be virgin already);
-    returns z (µm)."""
+    """Virgin state at voltage ``u_v`` and load ``f_n`` (a CRPI state ``cs`` must be virgin already;
+    ``scratch`` is as long as it); returns z (µm)."""
     s[s0] = 0.0
     s[s0 + 1] = u_v
     s[s0 + 2] = u_v
@@ -107,7 +114,9 @@ def hyst_reset(
     s[s0 + 4] = f_n
     s[s0 + 5] = f_n
     if p[p0] == KIND_CRPI:
-        zu = crpi_step(cp, cs.copy(), u_v, f_n, 0.0)  # the virgin model's value, without committing
+        for i in range(cs.shape[0]):
+            scratch[i] = cs[i]
+        zu = crpi_step(cp, scratch, u_v, f_n, 0.0)  # the virgin model's value, without committing
     else:
         zu = p[p0 + 1] * u_v + p[p0 + 2] * u_v * u_v
     z = zu
@@ -118,7 +127,7 @@ def hyst_reset(
     return z
 
 
-@numba.njit(cache=True)
+@kernel
 def hyst_substep(
     p: FloatArray,
     p0: int,
@@ -143,7 +152,7 @@ def hyst_substep(
     return hyst_effects(p, p0, s, s0, zu, u_v, du, f_n)
 
 
-@numba.njit(cache=True)
+@kernel
 def hyst_effects(
     p: FloatArray, p0: int, s: FloatArray, s0: int, zu: float, u_v: float, du: float, f_n: float
 ) -> float:
@@ -165,7 +174,7 @@ def hyst_effects(
     return z
 
 
-@numba.njit(cache=True)
+@kernel
 def _hyst_advance(
     p: FloatArray, s: FloatArray, cp: FloatArray, cs: FloatArray, u_v: float, f_n: float, n: int
 ) -> float:
@@ -174,7 +183,7 @@ def _hyst_advance(
     return s[7]
 
 
-@numba.njit(cache=True)
+@kernel
 def _hyst_run(
     p: FloatArray,
     s: FloatArray,
@@ -277,7 +286,8 @@ class Hysteresis:
     def reset(self, u_v: float = 0.0, f_n: float = 0.0) -> None:
         """Virgin state at ``u_v`` and ``f_n``, time 0."""
         self._cs = self.crpi_state()
-        hyst_reset(self._p, 0, self._s, 0, self.crpi_params, self._cs, float(u_v), float(f_n))
+        scratch = np.empty_like(self._cs)
+        hyst_reset(self._p, 0, self._s, 0, self.crpi_params, self._cs, scratch, float(u_v), float(f_n))
         self._clock.reset()
 
     @property

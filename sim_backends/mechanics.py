@@ -23,17 +23,24 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
 from sim_backends.config import LoadActuatorParams, MechanicsParams, PlantConfig, ResonanceParams
-from sim_backends.discrete import FloatArray, IntArray, SubStepClock, check_signal, substep_counts, zoh
+from sim_backends.discrete import (
+    FloatArray,
+    IntArray,
+    SubStepClock,
+    check_signal,
+    kernel,
+    substep_counts,
+    zoh,
+)
 
 NP = 21
 NS = 3
 
 
-@numba.njit(cache=True)
+@kernel
 def mech_reset(p: FloatArray, p0: int, s: FloatArray, s0: int, z_um: float, q_n: float) -> float:
     """At rest (static equilibrium) with ``z_um`` and ``q_n`` applied; returns x (µm)."""
     act = p[p0 + 2] != 0.0
@@ -46,7 +53,7 @@ def mech_reset(p: FloatArray, p0: int, s: FloatArray, s0: int, z_um: float, q_n:
     return x
 
 
-@numba.njit(cache=True)
+@kernel
 def mech_substep(p: FloatArray, p0: int, s: FloatArray, s0: int, z_um: float, q_n: float) -> float:
     """One internal step with ``z_um`` and ``q_n`` held; returns x (µm); the load is left in s[s0 + 2]."""
     act = p[p0 + 2] != 0.0
@@ -65,14 +72,14 @@ def mech_substep(p: FloatArray, p0: int, s: FloatArray, s0: int, z_um: float, q_
     return x
 
 
-@numba.njit(cache=True)
+@kernel
 def _mech_advance(p: FloatArray, s: FloatArray, z_um: float, q_n: float, n: int) -> float:
     for _ in range(n):
         mech_substep(p, 0, s, 0, z_um, q_n)
     return s[0]
 
 
-@numba.njit(cache=True)
+@kernel
 def _mech_run(
     p: FloatArray,
     s: FloatArray,

@@ -20,7 +20,6 @@ from __future__ import annotations
 import itertools
 from pathlib import Path
 
-import numba
 import numpy as np
 
 from sim_backends import amplifier as amp
@@ -29,7 +28,7 @@ from sim_backends import hysteresis as hys
 from sim_backends import mechanics as mec
 from sim_backends import sensor as sen
 from sim_backends.config import PlantConfig
-from sim_backends.discrete import FloatArray, check_signal, steps_reached
+from sim_backends.discrete import FloatArray, check_signal, kernel, steps_reached
 
 # ------------------------------------------------------------------------------------------ layout of P
 P_H = 0  # internal step h (s)
@@ -37,7 +36,7 @@ P_INV_H = 1  # 1/h
 P_NOISE_OFF = 2  # where the noise chunk starts in S
 P_NOISE_LEN = 3  # its length
 P_CP_OFF, P_CP_LEN = 4, 5  # a CRPI model's packed parameters in P (empty for Bouc–Wen)
-P_CS_OFF, P_CS_LEN = 6, 7  # and its packed state in S
+P_CS_OFF, P_CS_LEN = 6, 7  # and its packed state in S, followed by as long a scratch copy
 P_AMP = 8
 P_HYS = P_AMP + amp.NP
 P_CRP = P_HYS + hys.NP
@@ -61,7 +60,7 @@ O_X, O_F, O_U, O_Z, O_XTRUE = range(5)
 MODE_NONE, MODE_ACTUATOR, MODE_REPLAY = 0, 1, 2
 
 
-@numba.njit(cache=True)
+@kernel
 def _crpi_arrays(p: FloatArray, s: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Views of the CRPI model's packed parameters and state (empty for Bouc–Wen); no allocation."""
     a, n = int(p[P_CP_OFF]), int(p[P_CP_LEN])
@@ -69,7 +68,7 @@ def _crpi_arrays(p: FloatArray, s: FloatArray) -> tuple[FloatArray, FloatArray]:
     return p[a : a + n], s[b : b + m]
 
 
-@numba.njit(cache=True)
+@kernel
 def _run_substeps(p: FloatArray, s: FloatArray, u_v: float, q_n: float) -> bool:
     """Run the internal steps the requested time has reached; False when the noise chunk runs out first
     (the state is consistent: call again after a refill)."""
@@ -96,7 +95,7 @@ def _run_substeps(p: FloatArray, s: FloatArray, u_v: float, q_n: float) -> bool:
     return ok
 
 
-@numba.njit(cache=True)
+@kernel
 def plant_advance(p: FloatArray, s: FloatArray, u_v: float, q_n: float, dt_s: float) -> bool:
     """The streaming tick: account ``dt_s`` and run the internal steps with the stack command ``u_v`` (V)
     and the x-independent load ``q_n`` (N) held. False: the noise ran out, refill and call again with
@@ -105,7 +104,7 @@ def plant_advance(p: FloatArray, s: FloatArray, u_v: float, q_n: float, dt_s: fl
     return _run_substeps(p, s, u_v, q_n)
 
 
-@numba.njit(cache=True)
+@kernel
 def plant_run(
     p: FloatArray,
     s: FloatArray,
@@ -133,7 +132,7 @@ def plant_run(
     return u_v.shape[0]
 
 
-@numba.njit(cache=True)
+@kernel
 def plant_reset(p: FloatArray, s: FloatArray, q_n: float) -> None:
     """At rest at 0 V commanded with the x-independent load ``q_n``: every block in equilibrium (a CRPI
     model's state in S must be virgin already)."""
@@ -143,9 +142,11 @@ def plant_reset(p: FloatArray, s: FloatArray, q_n: float) -> None:
     s[S_PENDING] = 0.0
     us = amp.amp_reset(p, P_AMP, s, S_AMP, 0.0)
     cp, cs = _crpi_arrays(p, s)
+    b, m = int(p[P_CS_OFF]), int(p[P_CS_LEN])
+    scratch = s[b + m : b + 2 * m]
     f = q_n
     for _ in range(2):  # the load depends on x, x on z, z (load coupling) on the load: settle twice
-        z = hys.hyst_reset(p, P_HYS, s, S_HYS, cp, cs, us, f)
+        z = hys.hyst_reset(p, P_HYS, s, S_HYS, cp, cs, scratch, us, f)
         zc = crp.creep_reset(p, P_CRP, s, S_CRP, z)
         mec.mech_reset(p, P_MEC, s, S_MEC, zc, q_n)
         f = s[S_MEC + 2]
@@ -184,7 +185,7 @@ class Plant:
         p[P_END:] = cp
         p[P_CP_OFF], p[P_CP_LEN] = P_END, cp.size
         cs_off = S_SEN + self.sensor.ns
-        noise_off = cs_off + self._crpi_s0.size
+        noise_off = cs_off + 2 * self._crpi_s0.size
         p[P_CS_OFF], p[P_CS_LEN] = cs_off, self._crpi_s0.size
         p[P_NOISE_OFF] = noise_off
         p[P_NOISE_LEN] = self._noise.n

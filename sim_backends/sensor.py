@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
 from sim_backends.config import PlantConfig, SensorDelayParams, SensorGainOffsetParams, SensorParams
@@ -32,6 +31,7 @@ from sim_backends.discrete import (
     FloatArray,
     IntArray,
     check_signal,
+    kernel,
     split_steps,
     steps_reached,
     substep_counts,
@@ -42,7 +42,7 @@ NS = 5
 NOISE_PER_STEP = 2
 
 
-@numba.njit(cache=True)
+@kernel
 def quantize(v: float, q: float) -> float:
     """``v`` rounded to the nearest multiple of the step ``q`` (no rounding for q = 0)."""
     if q > 0.0:
@@ -50,7 +50,7 @@ def quantize(v: float, q: float) -> float:
     return v
 
 
-@numba.njit(cache=True)
+@kernel
 def _read_x(p: FloatArray, p0: int, s: FloatArray, s0: int, y: float) -> float:
     v = quantize(y, p[p0 + 9])
     sat = 0.0
@@ -65,12 +65,12 @@ def _read_x(p: FloatArray, p0: int, s: FloatArray, s0: int, y: float) -> float:
     return v
 
 
-@numba.njit(cache=True)
+@kernel
 def _read_f(p: FloatArray, p0: int, s: FloatArray, s0: int, f: float) -> None:
     s[s0 + 3] = quantize(f, p[p0 + 14]) if p[p0 + 12] != 0.0 else math.nan
 
 
-@numba.njit(cache=True)
+@kernel
 def sensor_reset(p: FloatArray, p0: int, s: FloatArray, s0: int, x_um: float, f_n: float) -> float:
     """At rest reading ``x_um`` and ``f_n`` for ever (no noise on this first reading); returns x_read."""
     y = p[p0] * x_um + p[p0 + 1]
@@ -82,7 +82,7 @@ def sensor_reset(p: FloatArray, p0: int, s: FloatArray, s0: int, x_um: float, f_
     return _read_x(p, p0, s, s0, y)
 
 
-@numba.njit(cache=True)
+@kernel
 def sensor_substep(
     p: FloatArray, p0: int, s: FloatArray, s0: int, x_um: float, f_n: float, n_x: float, n_f: float
 ) -> float:
@@ -137,7 +137,7 @@ class NoiseBuffer:
         self.rng.standard_normal(out=buf[off + rest : off + self.n])
 
 
-@numba.njit(cache=True)
+@kernel
 def _sensor_run(
     p: FloatArray,
     s: FloatArray,
