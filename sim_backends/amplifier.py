@@ -23,12 +23,11 @@ from sim_backends.config import (
     PlantConfig,
 )
 from sim_backends.discrete import (
+    Block,
     FloatArray,
     IntArray,
-    SubStepClock,
     check_signal,
     kernel,
-    substep_counts,
     zoh,
 )
 
@@ -100,7 +99,7 @@ def _amp_run(p: FloatArray, s: FloatArray, u_v: FloatArray, counts: IntArray, ou
         out[j] = s[2]
 
 
-class Amplifier:
+class Amplifier(Block):
     """The amplifier block on its own (streaming ``step`` and batch ``simulate``) and its packing into the
     fused plant kernel."""
 
@@ -115,11 +114,7 @@ class Amplifier:
         internal_step_s: float,
     ) -> None:
         self.base, self.lowpass, self.slew = base, lowpass, slew
-        self.h_s = float(internal_step_s)
-        self._p = np.zeros(NP)
-        self.pack(self._p, 0)
-        self._s = np.zeros(NS)
-        self._clock = SubStepClock(self.h_s)
+        self._start(internal_step_s)
         self.reset()
 
     @classmethod
@@ -168,5 +163,5 @@ class Amplifier:
         t, u = check_signal(t_s, u_v)
         self.reset()
         out = np.empty_like(t)
-        _amp_run(self._p, self._s, u, substep_counts(np.diff(t), 1.0 / self.h_s), out)
+        _amp_run(self._p, self._s, u, self._counts(t), out)
         return out

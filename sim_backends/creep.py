@@ -18,7 +18,13 @@ import math
 import numpy as np
 
 from sim_backends.config import CreepParams, PlantConfig, ThermalDriftParams
-from sim_backends.discrete import FloatArray, IntArray, SubStepClock, check_signal, kernel, substep_counts
+from sim_backends.discrete import (
+    Block,
+    FloatArray,
+    IntArray,
+    check_signal,
+    kernel,
+)
 
 MAX_MODES = 8
 NP = 2 + 2 * MAX_MODES + 3
@@ -75,7 +81,7 @@ def _creep_run(p: FloatArray, s: FloatArray, z: FloatArray, counts: IntArray, ou
         out[j] = v
 
 
-class Creep:
+class Creep(Block):
     """The creep-and-drift block on its own (streaming ``step``, batch ``simulate``) and its packing into
     the fused plant kernel."""
 
@@ -84,11 +90,7 @@ class Creep:
 
     def __init__(self, creep: CreepParams, drift: ThermalDriftParams, internal_step_s: float) -> None:
         self.creep, self.drift = creep, drift
-        self.h_s = float(internal_step_s)
-        self._p = np.zeros(NP)
-        self.pack(self._p, 0)
-        self._s = np.zeros(NS)
-        self._clock = SubStepClock(self.h_s)
+        self._start(internal_step_s)
         self._zc = 0.0
         self.reset()
 
@@ -138,5 +140,5 @@ class Creep:
         t, z = check_signal(t_s, z_um)
         self.reset()
         out = np.empty_like(t)
-        _creep_run(self._p, self._s, z, substep_counts(np.diff(t), 1.0 / self.h_s), out)
+        _creep_run(self._p, self._s, z, self._counts(t), out)
         return out

@@ -9,8 +9,9 @@ keeping the fractional remainder, so the plant's time is exact on average for an
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 from collections.abc import Callable
-from typing import Any, TypeVar, cast
+from typing import Any, ClassVar, TypeVar, cast
 
 import numba
 import numpy as np
@@ -99,6 +100,31 @@ class SubStepClock:
         k = n - self.n_done
         self.n_done = n
         return k
+
+
+class Block(ABC):
+    """Base of the plant's blocks: parameters packed into a flat array (for the fused kernel, at an
+    offset; for the block on its own, in its own arrays at offset 0) and the sub-step clock of its own
+    streaming ``step``."""
+
+    NP: ClassVar[int]
+    NS: ClassVar[int]
+
+    def _start(self, internal_step_s: float, n_state: int | None = None) -> None:
+        """Own parameter and state arrays and the clock; call from ``__init__`` once the fields are set."""
+        self.h_s = float(internal_step_s)
+        self._p = np.zeros(self.NP)
+        self.pack(self._p, 0)
+        self._s = np.zeros(self.NS if n_state is None else n_state)
+        self._clock = SubStepClock(self.h_s)
+
+    @abstractmethod
+    def pack(self, p: FloatArray, p0: int) -> None:
+        """Write the block's parameters into ``p[p0 : p0 + NP]``."""
+
+    def _counts(self, t_s: FloatArray) -> IntArray:
+        """Internal steps of each interval of the sample times ``t_s`` (batch form)."""
+        return substep_counts(np.diff(t_s), 1.0 / self.h_s)
 
 
 def split_steps(duration_s: float, h_s: float) -> tuple[int, float]:

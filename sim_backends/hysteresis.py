@@ -31,6 +31,7 @@ import numpy as np
 
 from rtloop.errors import BadInputError
 from rtloop.hysteresis import HysteresisError, HysteresisModel
+from rtloop.hysteresis.kernels import _play as play  # the play operator (1), one place
 from rtloop.hysteresis.kernels import crpi_step
 from rtloop.identify.modelfile import load_model
 from sim_backends.config import (
@@ -40,7 +41,7 @@ from sim_backends.config import (
     PlantConfig,
     RateDependenceParams,
 )
-from sim_backends.discrete import FloatArray, IntArray, SubStepClock, check_signal, kernel, substep_counts
+from sim_backends.discrete import Block, FloatArray, IntArray, check_signal, kernel
 
 NP = 16
 NS = 8
@@ -79,18 +80,6 @@ def bouc_wen_h(h: float, du: float, ad: float, beta: float, gamma: float) -> flo
     lam = beta + gamma
     hinf = ad * s / lam
     return hinf + (h - hinf) * math.exp(-lam * p)
-
-
-@kernel
-def play(y: float, x: float, r: float) -> float:
-    """The play (backlash) operator (1): max(x − r, min(x + r, y))."""
-    lo = x - r
-    hi = x + r
-    if y < lo:
-        return lo
-    if y > hi:
-        return hi
-    return y
 
 
 @kernel
@@ -217,7 +206,7 @@ def load_crpi(params: CrpiParams, base_dir: Path) -> HysteresisModel:
         raise BadInputError("[plant]", "plant.hysteresis.parameters", f"invalid model ({exc})") from None
 
 
-class Hysteresis:
+class Hysteresis(Block):
     """The hysteresis block on its own (streaming ``step``, batch ``simulate``) and its packing into the
     fused plant kernel. For the CRPI family, ``crpi_params`` and :meth:`crpi_state` are the model's packed
     arrays, which the plant keeps next to its own."""
@@ -234,16 +223,12 @@ class Hysteresis:
         base_dir: Path | None = None,
     ) -> None:
         self.family, self.rate, self.load = family, rate, load
-        self.h_s = float(internal_step_s)
         self.model: HysteresisModel | None = None
         if isinstance(family, CrpiParams):
             self.model = load_crpi(family, Path.cwd() if base_dir is None else Path(base_dir))
         self.crpi_params, cs = self.model.pack() if self.model is not None else (np.zeros(0), np.zeros(0))
         self._cs = cs
-        self._p = np.zeros(NP)
-        self.pack(self._p, 0)
-        self._s = np.zeros(NS)
-        self._clock = SubStepClock(self.h_s)
+        self._start(internal_step_s)
         self.reset()
 
     @classmethod
@@ -306,6 +291,6 @@ class Hysteresis:
         f = np.zeros_like(t) if f_n is None else check_signal(t, f_n)[1]
         self.reset(0.0, float(f[0]))
         out = np.empty_like(t)
-        counts = substep_counts(np.diff(t), 1.0 / self.h_s)
+        counts = self._counts(t)
         _hyst_run(self._p, self._s, self.crpi_params, self._cs, u, f, counts, out)
         return out

@@ -27,12 +27,11 @@ import numpy as np
 
 from sim_backends.config import LoadActuatorParams, MechanicsParams, PlantConfig, ResonanceParams
 from sim_backends.discrete import (
+    Block,
     FloatArray,
     IntArray,
-    SubStepClock,
     check_signal,
     kernel,
-    substep_counts,
     zoh,
 )
 
@@ -98,7 +97,7 @@ def _mech_run(
         f_out[j] = s[2]
 
 
-class Mechanics:
+class Mechanics(Block):
     """The mechanics block on its own (streaming ``step``, batch ``simulate``) and its packing into the
     fused plant kernel."""
 
@@ -113,11 +112,7 @@ class Mechanics:
         internal_step_s: float,
     ) -> None:
         self.base, self.resonance, self.load_actuator = base, resonance, load_actuator
-        self.h_s = float(internal_step_s)
-        self._p = np.zeros(NP)
-        self.pack(self._p, 0)
-        self._s = np.zeros(NS)
-        self._clock = SubStepClock(self.h_s)
+        self._start(internal_step_s)
         self.reset()
 
     @classmethod
@@ -206,5 +201,5 @@ class Mechanics:
         self.reset(0.0, float(q[0]))
         x_out = np.empty_like(t)
         f_out = np.empty_like(t)
-        _mech_run(self._p, self._s, z, q, substep_counts(np.diff(t), 1.0 / self.h_s), x_out, f_out)
+        _mech_run(self._p, self._s, z, q, self._counts(t), x_out, f_out)
         return x_out, f_out

@@ -28,13 +28,12 @@ import numpy as np
 
 from sim_backends.config import PlantConfig, SensorDelayParams, SensorGainOffsetParams, SensorParams
 from sim_backends.discrete import (
+    Block,
     FloatArray,
     IntArray,
     check_signal,
     kernel,
     split_steps,
-    steps_reached,
-    substep_counts,
 )
 
 NP = 16
@@ -168,7 +167,7 @@ def _sensor_run(
     return x.shape[0], 0, k
 
 
-class Sensor:
+class Sensor(Block):
     """The sensor block on its own (streaming ``step``, batch ``simulate``, its own noise) and its packing
     into the fused plant kernel."""
 
@@ -186,16 +185,11 @@ class Sensor:
     ) -> None:
         self.base, self.delay, self.gain_offset = base, delay, gain_offset
         self.has_load_cell = bool(has_load_cell)
-        self.h_s = float(internal_step_s)
-        self.ring_len = self._ring_len()
-        self._p = np.zeros(NP)
-        self.pack(self._p, 0)
-        self._s = np.zeros(NS + self.ring_len)
+        self.ring_len = split_steps(delay.delay_s, internal_step_s)[0] + 2 if delay.enabled else 1
+        self._start(internal_step_s, NS + self.ring_len)
         self._noise = NoiseBuffer(seed)
         self._buf = np.zeros(self._noise.n)
         self._k = 0
-        self._t_s = 0.0
-        self._n_done = 0
         self.reset()
 
     @classmethod
@@ -214,11 +208,6 @@ class Sensor:
     def ns(self) -> int:
         """State floats this block takes, ring included."""
         return NS + self.ring_len
-
-    def _ring_len(self) -> int:
-        if not self.delay.enabled:
-            return 1
-        return split_steps(self.delay.delay_s, self.h_s)[0] + 2
 
     def pack(self, p: FloatArray, p0: int) -> None:
         """Write the parameters into ``p[p0 : p0 + NP]``."""
@@ -248,8 +237,7 @@ class Sensor:
         sensor_reset(self._p, 0, self._s, 0, float(x_um), float(f_n))
         self._noise.reset(self._buf, 0)
         self._k = 0
-        self._t_s = 0.0
-        self._n_done = 0
+        self._clock.reset()
 
     @property
     def x_um(self) -> float:
@@ -268,16 +256,13 @@ class Sensor:
 
     def step(self, x_um: float, dt_s: float, f_n: float = 0.0) -> float:
         """Advance ``dt_s`` reading ``x_um`` and ``f_n`` held; x_read at the end (µm)."""
-        self._t_s += dt_s
-        target = steps_reached(self._t_s, 1.0 / self.h_s)
-        while self._n_done < target:
+        for _ in range(self._clock.advance(dt_s)):
             if self._k + NOISE_PER_STEP > self._noise.n:
                 self._noise.refill(self._buf, 0, self._k)
                 self._k = 0
             k = self._k
             sensor_substep(self._p, 0, self._s, 0, float(x_um), float(f_n), self._buf[k], self._buf[k + 1])
             self._k = k + NOISE_PER_STEP
-            self._n_done += 1
         return self.x_um
 
     def simulate(
@@ -288,7 +273,7 @@ class Sensor:
         t, x = check_signal(t_s, x_um)
         f = np.zeros_like(t) if f_n is None else check_signal(t, f_n)[1]
         self.reset(float(x[0]), float(f[0]))
-        counts = substep_counts(np.diff(t), 1.0 / self.h_s)
+        counts = self._counts(t)
         x_out = np.empty_like(t)
         f_out = np.empty_like(t)
         j, done = 0, 0
