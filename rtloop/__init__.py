@@ -6,4 +6,12 @@ Layers (DESIGN.md): ``rtloop.hysteresis`` (pure numerics of the paper's section 
 simulated plant and virtual devices in ``sim_backends``.
 """
 
+import os as _os
+
+# One BLAS thread per process unless the user says otherwise: on the 2-core machines rtloop targets, a
+# multi-threaded BLAS spins worker threads that fight the real-time loop and each other (a 10⁶ × 33
+# normal-equation product measured 0.6–6 s threaded against 0.1 s single-threaded on such a machine).
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    _os.environ.setdefault(_var, "1")
+
 __version__ = "0.1.0"

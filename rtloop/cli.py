@@ -247,8 +247,31 @@ def _add_identify(sub: Any) -> None:
     e.set_defaults(handler=_cmd_evaluate)
 
 
+# =========================================================================================== bench
+BENCH_SUBJECTS: dict[str, str] = {
+    "hysteresis": "rtloop.bench.hysteresis",
+}
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    import importlib
+
+    mod = importlib.import_module(BENCH_SUBJECTS[args.subject])
+    result = mod.run(quick=args.quick)
+    emit(args, result, mod.format_text(result))
+    return EXIT_OK
+
+
+def _add_bench(sub: Any) -> None:
+    p = sub.add_parser("bench", help="measure speed and jitter (figures for the closing notes)")
+    p.add_argument("subject", choices=sorted(BENCH_SUBJECTS), help="what to measure")
+    p.add_argument("--quick", action="store_true", help="a short run (smaller sizes), for a smoke test")
+    _add_json(p)
+    p.set_defaults(handler=_cmd_bench)
+
+
 # =========================================================================================== main
-COMMANDS: list[Callable[[Any], None]] = [_add_config, _add_identify]
+COMMANDS: list[Callable[[Any], None]] = [_add_config, _add_identify, _add_bench]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -409,3 +409,64 @@ def rdpi_batch(
         if t_i > 0:
             xdot = _rate_update(x[t_i], x[t_i - 1], xdot, t[t_i] - t[t_i - 1], tau)
     return xdot
+
+
+# ----------------------------------------------------------------------------------------- design rows
+@numba.njit(cache=True)
+def cumulative_design(
+    r: FloatArray,
+    v: FloatArray,
+    rows: NDArray[np.int64],
+    lam: FloatArray,
+    split: bool,
+    out: FloatArray,
+    col0: int,
+) -> None:
+    """Regressors of H1 in cumulative-weight form, written for the selected rows only.
+
+    The play operators (1) run over the whole signal v from the virgin state; at each row in ``rows``
+    (increasing sample indices) D_i = y_i − y_{i+1} (y_n ≡ 0) is written, so that Σ w_i y_i = Σ W_i D_i.
+    With ``split`` the columns are D_i·(1 − λ) then D_i·λ (λ = ``lam`` per row), the regressors of W at the
+    two ends of the rate range. ``out`` row k receives selected row k, from column ``col0``.
+    """
+    n = r.shape[0]
+    y = np.zeros(n)
+    k = 0
+    nrows = rows.shape[0]
+    for t in range(v.shape[0]):
+        if k >= nrows:
+            break
+        vt = v[t]
+        for i in range(n):
+            y[i] = _play(y[i], vt, r[i])
+        if t == rows[k]:
+            for i in range(n):
+                d = y[i] - y[i + 1] if i + 1 < n else y[i]
+                if split:
+                    out[k, col0 + i] = d * (1.0 - lam[k])
+                    out[k, col0 + n + i] = d * lam[k]
+                else:
+                    out[k, col0 + i] = d
+            k += 1
+
+
+@numba.njit(cache=True)
+def product_design(
+    r: FloatArray, v: FloatArray, rows: NDArray[np.int64], mult: FloatArray, out: FloatArray, col0: int
+) -> None:
+    """Regressors of a rate-dependent PI in plain form for the selected rows: y_i, then y_i·mult (per row)."""
+    n = r.shape[0]
+    y = np.zeros(n)
+    k = 0
+    nrows = rows.shape[0]
+    for t in range(v.shape[0]):
+        if k >= nrows:
+            break
+        vt = v[t]
+        for i in range(n):
+            y[i] = _play(y[i], vt, r[i])
+        if t == rows[k]:
+            for i in range(n):
+                out[k, col0 + i] = y[i]
+                out[k, col0 + n + i] = y[i] * mult[k]
+            k += 1

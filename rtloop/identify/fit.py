@@ -74,16 +74,16 @@ class FitResult:
 
 @dataclass
 class _Design:
-    """One trace's precomputed operator outputs and rates, restricted to its window rows."""
+    """One trace's window rows (sample indices), centred inputs and lagged rates."""
 
     trace: Trace
-    mask: NDArray[np.bool_]
-    Y1: FloatArray  # operator outputs in the window (rows × n1)
-    rate_u: FloatArray  # lagged filtered rate in the window
+    rows: NDArray[np.int64]
+    v: FloatArray  # u − u0 over the whole trace
+    rate_u: FloatArray  # lagged filtered rate at the window rows
     u: FloatArray
     f: FloatArray
     x: FloatArray
-    Y2: FloatArray | None = None
+    fv: FloatArray | None = None  # F − F0 over the whole trace
     rate_f: FloatArray | None = None
 
 
@@ -100,25 +100,26 @@ def _rate_range(values: list[FloatArray]) -> tuple[float, float]:
     return (lo - 0.05 * span, hi + 0.05 * span)
 
 
-def _cumulative_columns(Y: FloatArray) -> FloatArray:
-    """D_i = Y_i − Y_{i+1} (Y_n ≡ 0), so Σ w_i Y_i = Σ W_i D_i with W the cumulative weights."""
-    D = Y.copy()
-    D[:, :-1] -= Y[:, 1:]
-    return D
-
-
 def _decimate(n: int, most: int) -> NDArray[np.intp]:
     step = max(1, int(np.ceil(n / most)))
     return np.arange(0, n, step)
 
 
 class _Problem:
-    """The stacked regression of every trace's window rows for one model structure."""
+    """The stacked regression of every trace's window rows for one model structure.
+
+    One preallocated design matrix A = [G1 | G2] (rows: every trace's window samples): G1 the H1
+    regressors in cumulative-weight form (split at the rate-range ends for rate-dependent kinds), G2 the
+    offset column and, for crpi, the H2 regressors. Built by numba kernels without temporaries, since at
+    10⁶ samples every copy costs a noticeable fraction of a second.
+    """
 
     def __init__(
         self,
         designs: list[_Design],
         kind: ModelKind,
+        r1: FloatArray,
+        r2: FloatArray | None,
         ud_range: tuple[float, float],
         fd_range: tuple[float, float],
     ) -> None:
@@ -126,32 +127,33 @@ class _Problem:
         self.ud_lo, self.ud_hi = ud_range
         self.fd_lo, self.fd_hi = fd_range
         self.fd_scale = max(abs(self.fd_lo), abs(self.fd_hi), 1e-12)
-        g1, g2 = [], []
+        self.n1 = r1.size
+        split = kind != "pi"
+        self.p1 = self.n1 * (2 if split else 1)
+        n2 = r2.size if (kind == "crpi" and r2 is not None) else 0
+        self.p2 = 1 + 2 * n2
+        n_rows = sum(d.rows.size for d in designs)
+        self.A = np.zeros((n_rows, self.p1 + self.p2))
+        at = 0
         for d in designs:
-            D = _cumulative_columns(d.Y1)
-            if kind == "pi":
-                g1.append(D)
-            else:
-                lam = (np.clip(d.rate_u, self.ud_lo, self.ud_hi) - self.ud_lo) / (self.ud_hi - self.ud_lo)
-                g1.append(np.hstack([D * (1.0 - lam)[:, None], D * lam[:, None]]))
-            cols = [np.ones((d.x.size, 1))]
-            if kind == "crpi":
-                assert d.Y2 is not None and d.rate_f is not None
+            block = self.A[at : at + d.rows.size]
+            lam = (np.clip(d.rate_u, self.ud_lo, self.ud_hi) - self.ud_lo) / (self.ud_hi - self.ud_lo)
+            K.cumulative_design(r1, d.v, d.rows, lam, split, block, 0)
+            block[:, self.p1] = 1.0
+            if n2:
+                assert r2 is not None and d.fv is not None and d.rate_f is not None
                 fd = np.clip(d.rate_f, self.fd_lo, self.fd_hi) / self.fd_scale
-                cols += [d.Y2, d.Y2 * fd[:, None]]
-            g2.append(np.hstack(cols))
-        self.G1 = np.vstack(g1)
-        self.G2 = np.vstack(g2)
+                K.product_design(r2, d.fv, d.rows, fd, block, self.p1 + 1)
+            at += d.rows.size
+        self.G1 = self.A[:, : self.p1]
+        self.G2 = self.A[:, self.p1 :]
         self.x = np.concatenate([d.x for d in designs])
         self.u = np.concatenate([d.u for d in designs])
         self.f = np.concatenate([d.f for d in designs])
-        self.n1 = designs[0].Y1.shape[1]
-        self.p1 = self.G1.shape[1]
-        self.p2 = self.G2.shape[1]
 
     def linear(self, eps: float, target: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Stage 2: bounded least squares (12) with S = identity, fitting ``target`` (µm)."""
-        A = np.hstack([self.G1, self.G2])
+        A = self.A
         lower = np.r_[np.full(self.p1, eps), np.full(self.p2, -np.inf)]
         upper = np.full(self.p1 + self.p2, np.inf)
         # A tiny penalty on successive differences of W pins the weights of operators the data never
@@ -166,7 +168,7 @@ class _Problem:
                 rows.append(row)
         penalty = None
         if rows:
-            energy = float(np.mean(np.einsum("ij,ij->j", self.G1, self.G1)))
+            energy = float(np.einsum("ij,ij->", self.G1, self.G1)) / self.p1  # mean column energy
             penalty = np.sqrt(1e-9 * energy) * np.asarray(rows)
         theta = bounded_lsq(A, target, lower, upper, penalty)
         return theta[: self.p1], theta[self.p1 :]
@@ -276,17 +278,22 @@ def _prepare(
     designs: list[_Design] = []
     rates_u, rates_f = [], []
     for tr in traces:
-        mask = tr.window_mask(window)
-        Y1 = K.play_batch(r1, np.zeros(r1.size), np.ascontiguousarray(tr.u_v - u0))
+        rows = np.flatnonzero(tr.window_mask(window)).astype(np.int64)
         ru = _lagged(tr.t_s, tr.u_v, opts.rate_tau_s)
         rates_u.append(ru)
-        d = _Design(tr, mask, Y1[mask], ru[mask], tr.u_v[mask], tr.load()[mask], tr.x_um[mask])
+        d = _Design(
+            tr,
+            rows,
+            np.ascontiguousarray(tr.u_v - u0),
+            ru[rows],
+            tr.u_v[rows],
+            tr.load()[rows],
+            tr.x_um[rows],
+        )
         if kind == "crpi":
-            assert r2 is not None
-            Y2 = K.play_batch(r2, np.zeros(r2.size), np.ascontiguousarray(tr.load() - f0))
             rf = _lagged(tr.t_s, tr.load(), opts.rate_tau_s)
             rates_f.append(rf)
-            d.Y2, d.rate_f = Y2[mask], rf[mask]
+            d.fv, d.rate_f = np.ascontiguousarray(tr.load() - f0), rf[rows]
         designs.append(d)
     ud = _rate_range(rates_u)
     fd = _rate_range(rates_f) if rates_f else (0.0, 0.0)
@@ -298,7 +305,7 @@ def _fit_kind(
 ) -> HysteresisModel:
     t0 = time.perf_counter()
     designs, r1, u0, r2, f0, ud, fd = _prepare(traces, window, opts, kind)
-    prob = _Problem(designs, kind, ud, fd)
+    prob = _Problem(designs, kind, r1, r2, ud, fd)
     stages["operators_s"] = time.perf_counter() - t0
     u_span = float(np.ptp(prob.u)) or 1.0
     x_span = float(np.ptp(prob.x)) or 1.0

@@ -6,6 +6,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import cho_factor, cho_solve, cholesky
 from scipy.optimize import lsq_linear
+from threadpoolctl import threadpool_limits
 
 FloatArray = NDArray[np.float64]
 
@@ -29,14 +30,17 @@ def bounded_lsq(
     A = np.asarray(A, dtype=float)
     b = np.asarray(b, dtype=float)
     p = A.shape[1]
-    scale = np.sqrt(np.einsum("ij,ij->j", A, A))
-    scale[scale == 0] = 1.0
-    As = A / scale
-    G = As.T @ As
-    g = As.T @ b
+    # BLAS on one thread: threaded BLAS on a loaded 2-core machine is 5-50x slower here, not faster
+    with threadpool_limits(limits=1, user_api="blas"):
+        G = A.T @ A  # no scaled copy of A (it may have millions of rows)
+        g = A.T @ b
     if penalty is not None:
-        Ps = np.asarray(penalty, dtype=float) / scale
-        G = G + Ps.T @ Ps
+        P = np.asarray(penalty, dtype=float)
+        G = G + P.T @ P
+    scale = np.sqrt(np.diag(G)).copy()
+    scale[scale == 0] = 1.0
+    G = G / np.outer(scale, scale)
+    g = g / scale
     G[np.diag_indices(p)] += 1e-12 * max(float(np.trace(G)) / p, 1e-300)
     try:
         R = cholesky(G, lower=False)
