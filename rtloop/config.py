@@ -203,11 +203,47 @@ ReferenceConfig = Annotated[
 
 
 # --------------------------------------------------------------------------------------------- controller
+class ReferenceModelConfig(Section):
+    """The MRAC's reference model: (35) by default, any stable strictly proper transfer function of
+    relative degree ≥ 2, or ``trajectory`` (x_m is the reference itself)."""
+
+    kind: Literal["transfer_function", "trajectory"] = "transfer_function"
+    num: list[float] = Field(default_factory=lambda: [3040.0], description="numerator of G(s)")
+    den: list[float] = Field(default_factory=lambda: [1.0, 28.0, 3040.0], description="denominator of G(s)")
+
+    @model_validator(mode="after")
+    def _proper(self) -> ReferenceModelConfig:
+        if self.kind == "transfer_function":
+            from rtloop.control.reference import discretise
+
+            discretise(self.num, self.den, 1e-3)  # raises ValueError with the reason
+        return self
+
+
 class ControllerConfig(Section):
     """Which controller runs at each tick and its parameters (see ``rtloop.control``)."""
 
     kind: Literal["mrac", "feedforward", "pid"] = Field("mrac", description="the Controller behind the seam")
     model: str | None = Field(None, description="hysteresis model JSON (relative to the rig file)")
+    preset: Literal["quasistatic", "stage", "paper"] = Field(
+        "quasistatic", description="design model of the MRAC law (see rtloop.control.mrac)"
+    )
+    k: float = Field(21.0, gt=0.0, description="backstepping gain k (1/s), the paper's 21")
+    s: float = Field(2.8, gt=0.0, description="backstepping gain s (1/s), the paper's 2.8")
+    k_s_n_per_um: float = Field(60.0, gt=0.0, description="stack stiffness k_s (N/µm), the paper's 60")
+    mass_kg: float = Field(0.06, gt=0.0, description="equivalent mass m (kg) of the stage preset and (17)")
+    damping_n_s_per_um: float = Field(0.0, ge=0.0, description="damping c (N·s/µm) of the stage preset")
+    lag_s: float = Field(0.0, ge=0.0, description="lag fed forward as τ·dx_m/dt (s): amplifier, sensor, ZOH")
+    xdot_tau_s: float = Field(2e-4, ge=0.0, description="low-pass of the dx/dt estimate (s)")
+    load_compensation: Literal["auto", "compliance", "none"] = Field(
+        "auto", description="add F/k_s to H: auto = when the model has no load branch"
+    )
+    reference_model: ReferenceModelConfig = Field(default_factory=ReferenceModelConfig)
+    kp_v_per_um: float = Field(0.0, description="PID proportional gain (V/µm)")
+    ki_v_per_um_s: float = Field(0.0, description="PID integral gain (V/(µm·s))")
+    kd_v_s_per_um: float = Field(0.0, description="PID derivative gain (V·s/µm)")
+    d_filter_s: float = Field(1e-4, ge=0.0, description="PID derivative low-pass (s)")
+    bias_v: float = Field(0.0, description="PID output bias (V)")
 
 
 # --------------------------------------------------------------------------------------------- driver

@@ -18,8 +18,15 @@ from drivers.base import Measurement
 class Controller(Protocol):
     """What the loop needs from a controller."""
 
-    x_m_um: float
-    e_um: float
+    @property
+    def x_m_um(self) -> float:
+        """Reference-model output x_m (µm) of the last step."""
+        ...
+
+    @property
+    def e_um(self) -> float:
+        """Tracking error e = x − x_m (µm) of the last step."""
+        ...
 
     def reset(self) -> None:
         """Back to the initial state (operators virgin, filters at rest)."""

@@ -117,7 +117,7 @@ def play_batch(r: FloatArray, y0: FloatArray, v: FloatArray) -> FloatArray:
 
 # ----------------------------------------------------------------------------------------- rate
 @numba.njit(cache=True, inline="always")
-def _rate_update(x: float, x_prev: float, xdot: float, dt: float, tau: float) -> float:
+def rate_update(x: float, x_prev: float, xdot: float, dt: float, tau: float) -> float:
     """Filtered derivative: backward difference through a one-pole low-pass of time constant tau
     (exact discretisation a = exp(−dt/τ)); tau = 0 is the plain backward difference."""
     if dt <= 0.0:
@@ -138,7 +138,7 @@ def lagged_rates(t: FloatArray, x: FloatArray, tau: float) -> FloatArray:
     xdot = 0.0
     for i in range(1, N):
         out[i] = xdot
-        xdot = _rate_update(x[i], x[i - 1], xdot, t[i] - t[i - 1], tau)
+        xdot = rate_update(x[i], x[i - 1], xdot, t[i] - t[i - 1], tau)
     return out
 
 
@@ -230,8 +230,8 @@ def _h2_step(p: FloatArray, s: FloatArray, F: float) -> float:
 @numba.njit(cache=True)
 def _commit_rates(p: FloatArray, s: FloatArray, u: float, F: float, dt: float) -> None:
     if s[S_INIT] > 0.5:
-        s[S_UDOT] = _rate_update(u, s[S_UPREV], s[S_UDOT], dt, p[P_TAU_U])
-        s[S_FDOT] = _rate_update(F, s[S_FPREV], s[S_FDOT], dt, p[P_TAU_F])
+        s[S_UDOT] = rate_update(u, s[S_UPREV], s[S_UDOT], dt, p[P_TAU_U])
+        s[S_FDOT] = rate_update(F, s[S_FPREV], s[S_FDOT], dt, p[P_TAU_F])
     else:
         s[S_UDOT] = 0.0
         s[S_FDOT] = 0.0
@@ -407,7 +407,7 @@ def rdpi_batch(
             acc += (b[i] + k[i] * xd) * yi
         out[t_i] = acc
         if t_i > 0:
-            xdot = _rate_update(x[t_i], x[t_i - 1], xdot, t[t_i] - t[t_i - 1], tau)
+            xdot = rate_update(x[t_i], x[t_i - 1], xdot, t[t_i] - t[t_i - 1], tau)
     return xdot
 
 

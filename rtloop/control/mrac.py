@@ -1,0 +1,172 @@
+"""The MRAC of section III (18)–(26) with inverse-CRPI compensation, and its open-loop feedforward baseline.
+
+The law is derived for a design model ẍ = a(x, ẋ, F) + b·w by backstepping: with e = x − x_m (18),
+α = −k e + ẋ_m and e1 = ẋ − α (20), choosing
+
+    w = (ẍ_m − a + (k² − 1)·e − (k + s)·e1) / b                                        (24), general
+
+gives ė1 = −e − s·e1 (30) and V̇₂ = −k e² − s e1² ≤ 0 (31), so e and e1 → 0 (32)–(33). The voltage is
+u = H_u⁻¹[H; F] (25): the CRPI inverse (27)–(29) at the current rate, with the load branch H2[F] and the
+coupling term Λ[u, F] compensated inside it (Λ's dependence on u resolved by fixed-point iteration from
+the previous u: see ``rtloop.hysteresis.kernels.crpi_inverse_step``). (26), the load inverse, is not used:
+rtloop treats F as a measured disturbance, not a command.
+
+Sign convention: x, H and e are positive in the extension direction of the stack (µm); a compressive load
+F > 0 (N) pushes x down. Presets of the design model (``preset``):
+
+- ``"paper"``: the paper's (17), a = F/m, b = −K_E = −k_s/m, H = w. Exactly (24)–(25). Its model has no
+  spring on x, so on a real stage (quasi-static below resonance, x ≈ H) this law acts as a weak
+  proportional controller with a wrong-signed acceleration feedforward; kept for reference.
+- ``"stage"``: a mass–spring–damper, a = −(k_s x + c ẋ + F)/m, b = k_s/m, H = w. Exact cancellation of the
+  stage's dynamics; with gains of the paper's size (k·s ≪ k_s/m) the static error grows as
+  (k_s/m)/(1 + k s) times the inverse's error, so it needs k, s of the order of the resonance.
+- ``"quasistatic"`` (default): below its first resonance the stage is x = H − F/k_s (the load term only
+  when the hysteresis model has no load branch of its own). The design model is this map dynamically
+  extended twice, ẍ = Ḧ − F̈/k_s, i.e. a = −F̈/k_s, b = 1 with w = Ḧ; integrating the law twice gives
+
+      H = x_m + τ·ẋ_m + F/k_s − (k + s)·∫e dt − (1 + k s)·∬e dt²,
+
+  whose error obeys (30) exactly for that design model (ë + (k+s)ė + (1+ks)e = 0). τ (``lag_s``) feeds
+  forward the amplifier/sensor lag of the rig. The integrators are held while the output is beyond the
+  voltage limits (conditional integration), so they never wind up against the clamp.
+
+ẋ is estimated from the sampled x by a backward difference through a one-pole low-pass of time constant
+``xdot_tau_s`` (exactly discretised for each tick's measured dt); the ``quasistatic`` law does not need it
+(its integrals replace ẋ), it is used for e1 (recorded) and by the other presets. dt is the time between
+successive measurements, so the controller sees the jitter that really happened; the reference model is
+advanced at the nominal period.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from drivers.base import Measurement
+from rtloop.control import kernels as CK
+from rtloop.control.reference import PAPER_DEN, PAPER_NUM, discretise
+from rtloop.hysteresis.model import HysteresisModel
+
+FloatArray = NDArray[np.float64]
+Preset = Literal["quasistatic", "stage", "paper", "feedforward"]
+_PRESETS = {
+    "quasistatic": CK.PRESET_QUASISTATIC,
+    "stage": CK.PRESET_STAGE,
+    "paper": CK.PRESET_PAPER,
+    "feedforward": CK.PRESET_FEEDFORWARD,
+}
+
+
+@dataclass
+class MracSettings:
+    """Gains k, s (1/s); k_s (N/µm), m (kg), c (N·s/µm) of the design model; lag τ (s); ẋ filter (s);
+    the reference model (transfer function num/den, or the trajectory itself); period T (s); voltage
+    limits (V) for anti-windup; whether to add the compliance term F/k_s (None: when the model has no
+    load branch)."""
+
+    preset: Preset = "quasistatic"
+    k: float = 21.0
+    s: float = 2.8
+    k_s_n_per_um: float = 60.0
+    mass_kg: float = 0.06
+    damping_n_s_per_um: float = 0.0
+    lag_s: float = 0.0
+    xdot_tau_s: float = 2e-4
+    reference_kind: Literal["transfer_function", "trajectory"] = "transfer_function"
+    num: list[float] = field(default_factory=lambda: list(PAPER_NUM))
+    den: list[float] = field(default_factory=lambda: list(PAPER_DEN))
+    period_s: float = 1e-3
+    u_min_v: float = -1e9
+    u_max_v: float = 1e9
+    load_compliance: bool | None = None
+
+
+class MracController:
+    """The MRAC with inverse-CRPI compensation behind the Controller seam (``step(ref_um, m) -> V``)."""
+
+    def __init__(self, model: HysteresisModel, settings: MracSettings) -> None:
+        model.check_invertible()
+        self.model = model
+        self.settings = settings
+        st = settings
+        if st.preset not in _PRESETS:
+            raise ValueError(f"unknown preset {st.preset!r}; expected one of {', '.join(_PRESETS)}")
+        if not (st.k > 0 and st.s > 0):
+            raise ValueError("gains k and s must be > 0")
+        ref = discretise(st.num, st.den, st.period_s) if st.reference_kind == "transfer_function" else None
+        n = ref.order if ref is not None else 0
+        cp = np.zeros(CK.C_HEADER + n * n + 4 * n)
+        cp[CK.C_PRESET] = _PRESETS[st.preset]
+        cp[CK.C_K], cp[CK.C_S] = st.k, st.s
+        cp[CK.C_KE] = st.k_s_n_per_um * 1e6 / st.mass_kg
+        cp[CK.C_CM] = st.damping_n_s_per_um * 1e6 / st.mass_kg
+        cp[CK.C_FM] = 1e6 / st.mass_kg
+        cp[CK.C_KS] = st.k_s_n_per_um
+        cp[CK.C_LAG] = st.lag_s
+        cp[CK.C_TAUD] = st.xdot_tau_s
+        compliance = st.load_compliance if st.load_compliance is not None else model.h2 is None
+        cp[CK.C_LOADCOMP] = 1.0 if compliance else 0.0
+        cp[CK.C_REFKIND] = CK.REF_TRANSFER_FUNCTION if ref is not None else CK.REF_TRAJECTORY
+        cp[CK.C_NREF] = n
+        cp[CK.C_T] = st.period_s
+        cp[CK.C_UMIN], cp[CK.C_UMAX] = st.u_min_v, st.u_max_v
+        if ref is not None:
+            o = CK.C_HEADER
+            for arr in (ref.Ad.reshape(-1), ref.Bd, ref.C, ref.CA, ref.CA2):
+                cp[o : o + arr.size] = arr
+                o += arr.size
+            cp[CK.C_CAB] = ref.CAB
+        self._cp = cp
+        self._n_ref = n
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to rest: reference model at zero, integrators empty, inverse operators virgin."""
+        self._cs = np.zeros(CK.X_HEADER + 2 * self._n_ref)
+        self._hp, self._hs = self.model.pack()
+
+    def step(self, ref_um: float, measurement: Measurement) -> float:
+        """The raw control voltage (V) for this tick."""
+        return float(
+            CK.mrac_step(
+                self._cp,
+                self._cs,
+                self._hp,
+                self._hs,
+                ref_um,
+                measurement.x_um,
+                measurement.f_n,
+                measurement.t_s,
+            )
+        )
+
+    @property
+    def x_m_um(self) -> float:
+        """Reference-model output x_m (µm) of the last step."""
+        return float(self._cs[CK.X_XM])
+
+    @property
+    def e_um(self) -> float:
+        """Tracking error e = x − x_m (µm) of the last step (18)."""
+        return float(self._cs[CK.X_E])
+
+    @property
+    def e1_um_per_s(self) -> float:
+        """e1 = ẋ − α (µm/s) of the last step (20)."""
+        return float(self._cs[CK.X_E1])
+
+    @property
+    def h_um(self) -> float:
+        """Commanded hysteresis output H (µm) of the last step (24)."""
+        return float(self._cs[CK.X_H])
+
+
+class FeedforwardController(MracController):
+    """Baseline: the open-loop inverse-CRPI feedforward alone, u = H⁻¹[x_m + τ ẋ_m (+ F/k_s); F]."""
+
+    def __init__(self, model: HysteresisModel, settings: MracSettings) -> None:
+        st = MracSettings(**{**settings.__dict__, "preset": "feedforward"})
+        super().__init__(model, st)
