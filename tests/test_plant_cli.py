@@ -153,3 +153,13 @@ def test_unwritable_output_is_exit_2(tmp_path: Path) -> None:
         "simulate", RIG, "--excitation", "sine", "--duration", "0.01", "--out", str(tmp_path / "no" / "x.csv")
     )
     assert r.returncode == 2 and "cannot write" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_bench_plant_quick_reports_every_figure() -> None:
+    r = run_cli("bench", "plant", "--quick", "--json")
+    assert r.returncode == 0, r.stderr
+    obj = json.loads(r.stdout)
+    for k in ("no_effects", "all_effects", "ideal_default"):
+        assert obj[f"stream_{k}"]["median_us"] > 0 and obj[f"stream_{k}"]["p99_us"] > 0
+    assert obj["batch_all_effects_50khz"]["batch_samples_per_s"] > 0
+    assert obj["driver_all_effects"]["median_us"] > 0 and obj["dispatch_floor"]["median_us"] > 0

@@ -117,7 +117,7 @@ def play_batch(r: FloatArray, y0: FloatArray, v: FloatArray) -> FloatArray:
 
 # ----------------------------------------------------------------------------------------- rate
 @numba.njit(cache=True, inline="always")
-def _rate_update(x: float, x_prev: float, xdot: float, dt: float, tau: float) -> float:
+def rate_update(x: float, x_prev: float, xdot: float, dt: float, tau: float) -> float:
     """Filtered derivative: backward difference through a one-pole low-pass of time constant tau
     (exact discretisation a = exp(−dt/τ)); tau = 0 is the plain backward difference."""
     if dt <= 0.0:
@@ -138,7 +138,7 @@ def lagged_rates(t: FloatArray, x: FloatArray, tau: float) -> FloatArray:
     xdot = 0.0
     for i in range(1, N):
         out[i] = xdot
-        xdot = _rate_update(x[i], x[i - 1], xdot, t[i] - t[i - 1], tau)
+        xdot = rate_update(x[i], x[i - 1], xdot, t[i] - t[i - 1], tau)
     return out
 
 
@@ -230,8 +230,8 @@ def _h2_step(p: FloatArray, s: FloatArray, F: float) -> float:
 @numba.njit(cache=True)
 def _commit_rates(p: FloatArray, s: FloatArray, u: float, F: float, dt: float) -> None:
     if s[S_INIT] > 0.5:
-        s[S_UDOT] = _rate_update(u, s[S_UPREV], s[S_UDOT], dt, p[P_TAU_U])
-        s[S_FDOT] = _rate_update(F, s[S_FPREV], s[S_FDOT], dt, p[P_TAU_F])
+        s[S_UDOT] = rate_update(u, s[S_UPREV], s[S_UDOT], dt, p[P_TAU_U])
+        s[S_FDOT] = rate_update(F, s[S_FPREV], s[S_FDOT], dt, p[P_TAU_F])
     else:
         s[S_UDOT] = 0.0
         s[S_FDOT] = 0.0
@@ -407,5 +407,66 @@ def rdpi_batch(
             acc += (b[i] + k[i] * xd) * yi
         out[t_i] = acc
         if t_i > 0:
-            xdot = _rate_update(x[t_i], x[t_i - 1], xdot, t[t_i] - t[t_i - 1], tau)
+            xdot = rate_update(x[t_i], x[t_i - 1], xdot, t[t_i] - t[t_i - 1], tau)
     return xdot
+
+
+# ----------------------------------------------------------------------------------------- design rows
+@numba.njit(cache=True)
+def cumulative_design(
+    r: FloatArray,
+    v: FloatArray,
+    rows: NDArray[np.int64],
+    lam: FloatArray,
+    split: bool,
+    out: FloatArray,
+    col0: int,
+) -> None:
+    """Regressors of H1 in cumulative-weight form, written for the selected rows only.
+
+    The play operators (1) run over the whole signal v from the virgin state; at each row in ``rows``
+    (increasing sample indices) D_i = y_i − y_{i+1} (y_n ≡ 0) is written, so that Σ w_i y_i = Σ W_i D_i.
+    With ``split`` the columns are D_i·(1 − λ) then D_i·λ (λ = ``lam`` per row), the regressors of W at the
+    two ends of the rate range. ``out`` row k receives selected row k, from column ``col0``.
+    """
+    n = r.shape[0]
+    y = np.zeros(n)
+    k = 0
+    nrows = rows.shape[0]
+    for t in range(v.shape[0]):
+        if k >= nrows:
+            break
+        vt = v[t]
+        for i in range(n):
+            y[i] = _play(y[i], vt, r[i])
+        if t == rows[k]:
+            for i in range(n):
+                d = y[i] - y[i + 1] if i + 1 < n else y[i]
+                if split:
+                    out[k, col0 + i] = d * (1.0 - lam[k])
+                    out[k, col0 + n + i] = d * lam[k]
+                else:
+                    out[k, col0 + i] = d
+            k += 1
+
+
+@numba.njit(cache=True)
+def product_design(
+    r: FloatArray, v: FloatArray, rows: NDArray[np.int64], mult: FloatArray, out: FloatArray, col0: int
+) -> None:
+    """Regressors of a rate-dependent PI in plain form for the selected rows: y_i, then y_i·mult (per row)."""
+    n = r.shape[0]
+    y = np.zeros(n)
+    k = 0
+    nrows = rows.shape[0]
+    for t in range(v.shape[0]):
+        if k >= nrows:
+            break
+        vt = v[t]
+        for i in range(n):
+            y[i] = _play(y[i], vt, r[i])
+        if t == rows[k]:
+            for i in range(n):
+                out[k, col0 + i] = y[i]
+                out[k, col0 + n + i] = y[i] * mult[k]
+            k += 1

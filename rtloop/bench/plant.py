@@ -1,6 +1,6 @@
-"""Benchmark of the simulated plant: streaming tick cost and batch throughput.
+"""``rtloop bench plant``: the simulated plant's streaming tick cost and batch throughput.
 
-    PYTHONPATH=. python benchmarks/bench_plant.py [--ticks N] [--json]
+    rtloop bench plant [--quick] [--json]
 
 - streaming: ``Plant.step(u, 1 ms)`` (50 internal steps of 20 µs), median and p99 µs per tick, for the
   default rig's plant with no effect (noise, quantization, load actuator, sensor low-pass kept) and with
@@ -16,11 +16,8 @@ Targets (issue 3): streaming ≤ 10 µs with no effects, ≤ 20 µs with all on;
 
 from __future__ import annotations
 
-import argparse
 import gc
-import json
 import math
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -28,15 +25,14 @@ from typing import Any
 import numba
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from drivers.base import DriverContext
+from drivers.sim import SimDriver, SimSettings
+from rtloop.config import load_rig
+from sim_backends.config import PlantConfig
+from sim_backends.effects import without_effects
+from sim_backends.plant import Plant
 
-from drivers.base import DriverContext  # noqa: E402
-from drivers.sim import SimDriver, SimSettings  # noqa: E402
-from rtloop.config import load_rig  # noqa: E402
-from sim_backends.config import PlantConfig  # noqa: E402
-from sim_backends.effects import without_effects  # noqa: E402
-from sim_backends.plant import Plant  # noqa: E402
+DEFAULT_RIG = Path(__file__).resolve().parents[2] / "configs" / "sim.toml"
 
 
 @numba.njit(cache=True)
@@ -129,59 +125,58 @@ def bench_batch(plant: Plant, rate_hz: float, seconds: float) -> dict[str, float
     }
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--ticks", type=int, default=20000, help="timed ticks per streaming case")
-    ap.add_argument("--json", action="store_true", help="print one JSON object")
-    args = ap.parse_args()
-
-    bench = load_rig(ROOT / "configs" / "sim.toml").config.plant
+def run(quick: bool = False) -> dict[str, Any]:
+    """All figures of the plant benchmark (``quick``: fewer ticks and shorter signals, a smoke test)."""
+    ticks = 2_000 if quick else 20_000
+    scale = 0.1 if quick else 1.0
+    bench = load_rig(DEFAULT_RIG).config.plant  # a BadInputError naming the path when it is not there
     cases = {
         "no_effects": without_effects(bench),
         "all_effects": bench,
         "ideal_default": PlantConfig(),
     }
     plants = {k: Plant(v) for k, v in cases.items()}
-    gc.disable()
+    gc.disable()  # the loop holds the collector off during a run too
     try:
-        res: dict[str, Any] = {"dispatch_floor": bench_dispatch(plants["all_effects"], args.ticks)}
+        res: dict[str, Any] = {"dispatch_floor": bench_dispatch(plants["all_effects"], ticks)}
         for k, p in plants.items():
-            res[f"stream_{k}"] = bench_stream(p, args.ticks)
-        res["driver_all_effects"] = bench_driver(bench, args.ticks)
-        res["driver_no_effects"] = bench_driver(cases["no_effects"], args.ticks)
+            res[f"stream_{k}"] = bench_stream(p, ticks)
+        res["driver_all_effects"] = bench_driver(bench, ticks)
+        res["driver_no_effects"] = bench_driver(cases["no_effects"], ticks)
         for k in ("ideal_default", "no_effects", "all_effects"):
-            res[f"batch_{k}_50khz"] = bench_batch(plants[k], 50_000.0, 4.0)
-            res[f"batch_{k}_10khz"] = bench_batch(plants[k], 10_000.0, 10.0)
+            res[f"batch_{k}_50khz"] = bench_batch(plants[k], 50_000.0, 4.0 * scale)
+            res[f"batch_{k}_10khz"] = bench_batch(plants[k], 10_000.0, 10.0 * scale)
     finally:
         gc.enable()
     floor = res["dispatch_floor"]["median_us"]
     for k in ("no_effects", "all_effects", "ideal_default"):
         res[f"stream_{k}"]["ratio_to_dispatch_floor"] = res[f"stream_{k}"]["median_us"] / floor
-    res["config"] = {"internal_step_s": bench.internal_step_s, "tick_s": 1e-3, "ticks": args.ticks}
-    if args.json:
-        print(json.dumps(res))
-        return 0
-    print(f"plant benchmark ({args.ticks} ticks of 1 ms, internal step {bench.internal_step_s * 1e6:g} µs)")
-    print(f"  {'streaming':32s} {'median µs':>10s} {'p99 µs':>10s} {'× floor':>8s}")
+    res["config"] = {"internal_step_s": bench.internal_step_s, "tick_s": 1e-3, "ticks": ticks}
+    return res
+
+
+def format_text(res: dict[str, Any]) -> str:
+    """The figures for people."""
+    c = res["config"]
+    lines = [
+        f"plant benchmark ({c['ticks']} ticks of 1 ms, internal step {c['internal_step_s'] * 1e6:g} µs)",
+        f"  {'streaming':32s} {'median µs':>10s} {'p99 µs':>10s} {'× floor':>8s}",
+    ]
     for k in ("no_effects", "all_effects", "ideal_default"):
         r = res[f"stream_{k}"]
         ratio = r["ratio_to_dispatch_floor"]
-        print(f"  {'step, ' + k:32s} {r['median_us']:10.2f} {r['p99_us']:10.2f} {ratio:8.1f}")
+        lines.append(f"  {'step, ' + k:32s} {r['median_us']:10.2f} {r['p99_us']:10.2f} {ratio:8.1f}")
     for k in ("driver_no_effects", "driver_all_effects"):
         r = res[k]
-        print(f"  {'sim read+write, ' + k[7:]:32s} {r['median_us']:10.2f} {r['p99_us']:10.2f}")
+        lines.append(f"  {'sim read+write, ' + k[7:]:32s} {r['median_us']:10.2f} {r['p99_us']:10.2f}")
     r = res["dispatch_floor"]
-    print(f"  {'empty njit call (floor)':32s} {r['median_us']:10.2f} {r['p99_us']:10.2f}")
-    print(f"  {'batch':32s} {'samples/s':>12s} {'step loop/s':>12s} {'ratio':>8s}")
+    lines.append(f"  {'empty njit call (floor)':32s} {r['median_us']:10.2f} {r['p99_us']:10.2f}")
+    lines.append(f"  {'batch':32s} {'samples/s':>12s} {'step loop/s':>12s} {'ratio':>8s}")
     for k in ("ideal_default", "no_effects", "all_effects"):
         for rate in ("50khz", "10khz"):
             r = res[f"batch_{k}_{rate}"]
-            print(
+            lines.append(
                 f"  {k + ' @ ' + rate:32s} {r['batch_samples_per_s']:12.3g} {r['loop_samples_per_s']:12.3g} "
                 f"{r['ratio_batch_over_loop']:8.1f}"
             )
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+    return "\n".join(lines)
