@@ -248,7 +248,9 @@ class LoadCouplingParams(EffectParams):
     z = z_u · (1 + g·F/1000) − c/1000 · F_r[F]
 
     with F the compressive load (N), g ``gain_change_per_kn``, c ``compliance_um_per_kn`` (on top of the
-    stack's elastic 1/k_s) and F_r the play operator (1) on the load with threshold ``threshold_n``.
+    stack's elastic 1/k_s) and F_r the play operator (1) on the load with threshold ``threshold_n``,
+    counted from the load at reset (the sensors are zeroed under it). z_u is the family's output (for a
+    CRPI model, its offset included).
     """
 
     gain_change_per_kn: float = Field(

@@ -14,6 +14,7 @@ from rtloop.config import load_rig
 from rtloop.hysteresis import HysteresisModel, RateDependentPI
 from rtloop.identify.modelfile import save_model
 from sim_backends.config import CrpiParams, LoadActuatorParams, PlantConfig, SignalConfig
+from sim_backends.effects import with_effect
 from sim_backends.plant import Plant
 from tests.conftest import CONFIGS
 
@@ -91,6 +92,9 @@ def test_time_is_exact_on_average_for_any_dt() -> None:
     total = float(np.sum(dts))
     assert plant.t_s == pytest.approx(total, rel=1e-12)
     assert plant.internal_steps == math.floor(total / 2e-5 + 1e-6)  # steps run: all that fit, none more
+    before = plant.internal_steps
+    plant.step(10.0, 2.0)  # one long step: 100 000 internal steps, several noise refills
+    assert plant.internal_steps == math.floor((total + 2.0) / 2e-5 + 1e-6) and before < plant.internal_steps
     with pytest.raises(ValueError):
         plant.step(0.0, -1e-3)
 
@@ -135,3 +139,18 @@ def test_crpi_family_steps_the_model_kernel(tmp_path: Path, source: str) -> None
     np.testing.assert_allclose(r["z_um"][1:], z_model, atol=1e-9)
     np.testing.assert_allclose(r["x_um"], r["z_um"], atol=1e-12)  # ideal mechanics and sensor
     assert r["z_um"][0] == pytest.approx(0.5)  # the model's value at its virgin state
+
+
+def test_hysteresis_effects_act_on_the_crpi_family_too() -> None:
+    base = PlantConfig(hysteresis=CrpiParams(parameters=_rdpi().to_dict()))
+    t = np.arange(3000) * 1e-4
+    u = 50.0 - 50.0 * np.cos(2 * np.pi * 50 * t)
+    f = np.full(t.size, 500.0)
+    ref = Plant(base).simulate(t, u, load_n=f)
+    rate = Plant(with_effect(base, "rate_dependence", {"half_width_um_per_kv_s": 0.2})).simulate(
+        t, u, load_n=f
+    )
+    load = Plant(with_effect(base, "load_coupling", {"compliance_um_per_kn": 0.0})).simulate(t, u, load_n=f)
+    assert np.max(np.abs(rate["z_um"] - ref["z_um"])) > 0.5  # ±2 µm at 10 kV/s mean rate
+    # the gain change only: z_u·(1 + g·F) with g = −0.05/kN, F = 500 N (the model's z_u includes its offset)
+    np.testing.assert_allclose(load["z_um"][1:], ref["z_um"][1:] * (1 - 0.05 * 0.5), rtol=1e-12)
