@@ -249,7 +249,7 @@ def _add_identify(sub: Any) -> None:
 
 # =========================================================================================== simulate
 EXCITATIONS = ("sine", "multisine", "chirp", "triangle", "steps", "tv_sine")
-LOAD_KINDS = ("none", "constant", *EXCITATIONS)
+LOAD_KINDS = ("none", "constant", "sine", "triangle")  # others: [plant.load_actuator.signal] in the rig
 
 
 def _floats(option: str, text: str | None) -> list[float] | None:
@@ -301,10 +301,6 @@ def _signal_from_args(
             levels = [fields["offset_v"] + sg * fields["amplitude_v"] for sg in sign]
         fields["times_s"] = times or []
         fields["levels_v"] = levels or []
-    elif kind == "steps":
-        raise BadInputError(
-            f"--{prefix}excitation", kind, "a load of steps needs [plant.load_actuator.signal]"
-        )
     try:
         return SignalConfig.model_validate(fields), fields
     except ValidationError as exc:
@@ -448,7 +444,10 @@ def _add_simulate(sub: Any) -> None:
     p.add_argument("--duration", type=float, required=True, help="length of the record (s)")
     p.add_argument("--rate-hz", type=float, default=10000.0, help="sample rate (Hz, default 10000)")
     p.add_argument(
-        "--load", choices=LOAD_KINDS, default=None, help="load actuator signal (default: the rig's)"
+        "--load",
+        choices=LOAD_KINDS,
+        default=None,
+        help="load actuator signal, overriding the rig's [plant.load_actuator.signal]",
     )
     p.add_argument("--load-amplitude-v", type=float, default=50.0, help="load signal amplitude (V)")
     p.add_argument("--load-offset-v", type=float, default=50.0, help="load signal offset (V)")
