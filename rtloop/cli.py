@@ -355,15 +355,12 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
                 overrides.append(f"plant.load_actuator.signal.{key}={json.dumps(load_fields[key])}")
     rig = load_rig(args.rig, overrides)
     plant_cfg = rig.config.plant
-    from sim_backends.plant import Plant  # numba: only once the arguments are good
+    from sim_backends.synthetic import synthesize  # numba: only once the arguments are good
 
-    plant = Plant(plant_cfg, rig.base_dir)
-    t = np.arange(n, dtype=float) / args.rate_hz
-    u = excitation.build().sample(t)
-    res = plant.simulate(t, u)
+    res = synthesize(plant_cfg, excitation.build(), args.rate_hz, n / args.rate_hz, rig.base_dir)
     out = Path(args.out)
-    has_load = plant.has_load_sensor
-    columns = {"t_s": t, "u_v": u, "x_um": res["x_um"]}
+    has_load = bool(np.any(np.isfinite(res["f_n"])))
+    columns = {"t_s": res["t_s"], "u_v": res["u_v"], "x_um": res["x_um"]}
     if has_load:
         columns["f_n"] = res["f_n"]
     fmt = "csv" if out.suffix.lower() == ".csv" else "recording"
@@ -379,7 +376,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
                 "meta": {
                     "source": "rtloop simulate",
                     "excitation": excitation.model_dump(),
-                    "seed": plant.seed,
+                    "seed": plant_cfg.seed,
                 },
             }
             cols = {**columns, "f_n": res["f_n"]}
@@ -401,7 +398,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         "columns": list(columns) if fmt == "csv" else ["t_s", "u_v", "x_um", "f_n"],
         "load": has_load,
         "effects": plant_cfg.enabled_effects(),
-        "seed": plant.seed,
+        "seed": plant_cfg.seed,
         "x_min_um": float(np.min(x)),
         "x_max_um": float(np.max(x)),
         "f_min_n": float(np.min(res["f_n"])) if has_load else None,
