@@ -419,7 +419,8 @@ def _add_simulate(sub: Any) -> None:
         "simulate",
         help="record synthetic data from a rig's simulated plant (CSV or native recording)",
         description="Drive the rig's [plant] with an excitation and record t_s, u_v, x_um (and f_n). "
-        "The reading at t[k] is taken before u[k] acts (the sampled-data loop of a real rig).",
+        "The excitation is played as a function generator would (on the plant's fine internal grid), so a "
+        "reading at t[k] lags the drive by one internal step, not by a recorded sample.",
     )
     p.add_argument("rig", help="rig file (TOML) whose [plant] to simulate")
     p.add_argument("--excitation", required=True, choices=EXCITATIONS, help="excitation voltage waveform")

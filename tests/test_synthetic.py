@@ -16,7 +16,9 @@ def test_oversampling_divides_the_period_into_internal_steps() -> None:
 
 
 def test_reading_lags_the_drive_by_one_fine_step_not_one_sample() -> None:
-    cfg = PlantConfig.model_validate({"hysteresis": {"kind": "bouc_wen", "alpha": 0.0}})  # z = d·u, ideal rest
+    cfg = PlantConfig.model_validate(
+        {"hysteresis": {"kind": "bouc_wen", "alpha": 0.0}}
+    )  # z = d·u, ideal rest
     f, rate = 100.0, 5000.0
     rec = synthesize(cfg, Sine(50.0, f, 50.0), rate, 0.2)
     d = cfg.hysteresis.d_um_per_v

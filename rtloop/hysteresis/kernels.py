@@ -7,12 +7,12 @@ functions, so they agree to the last bit.
 Packed layout of a CRPI-family model (``HysteresisModel.pack``): one flat parameter array ``p`` and one
 state array ``s``. Parameter header (indices ``P_*``) then the arrays, in order::
 
-    r1[n1] b1[n1] k1[n1]  bp[m] sig[m+1] Sb[m]  r2[n2] c2[n2] m2[n2]  W1[h] W2[h] bh[h] wo[h]
+    r1[n1] b1[n1] k1[n1] q1[n1]  bp[m] sig[m+1] Sb[m]  r2[n2] c2[n2] m2[n2] q2[n2]  W1[h] W2[h] bh[h] wo[h]
 
-- H1, the voltage branch (7): thresholds r1 (V), weights w1 = b1 + k1·u̇ (µm/V), input centre u0 (V);
+- H1, the voltage branch (7): thresholds r1 (V), weights w1 = b1 + k1·u̇ + q1·|u̇| (µm/V), centre u0 (V);
 - the output operator S (a superposition of dead-zone operators): breakpoints bp (µm), segment slopes
   sig, and S at the breakpoints Sb (precomputed);
-- H2, the load branch (8): thresholds r2 (N), weights w2 = c2 + m2·Ḟ (µm/N), centre F0 (N);
+- H2, the load branch (8): thresholds r2 (N), weights w2 = c2 + m2·Ḟ + q2·|Ḟ| (µm/N), centre F0 (N);
 - Λ, the coupling network (9): input weights W1 (on u), W2 (on F), hidden biases bh, output weights wo,
   output bias bo, and the scales that normalise u and F and map the output to µm.
 
@@ -43,7 +43,9 @@ P_ITERS = 19
 P_TOL = 20
 P_HAS_H2, P_HAS_NET = 21, 22
 # offsets of the arrays inside p, written by ``layout`` at packing time
-P_O_R1, P_O_B1, P_O_K1, P_O_BP, P_O_SIG, P_O_SB, P_O_R2, P_O_C2, P_O_M2, P_O_W1 = range(24, 34)
+P_O_R1, P_O_B1, P_O_K1, P_O_BP, P_O_SIG, P_O_SB, P_O_R2, P_O_C2, P_O_M2, P_O_W1, P_O_Q1, P_O_Q2 = range(
+    24, 36
+)
 P_HEADER = 40
 
 # state header
@@ -57,12 +59,14 @@ def layout(n1: int, m: int, n2: int, h: int) -> dict[int, int]:
         (P_O_R1, n1),
         (P_O_B1, n1),
         (P_O_K1, n1),
+        (P_O_Q1, n1),
         (P_O_BP, m),
         (P_O_SIG, m + 1),
         (P_O_SB, m),
         (P_O_R2, n2),
         (P_O_C2, n2),
         (P_O_M2, n2),
+        (P_O_Q2, n2),
         (P_O_W1, 4 * h),
     ]
     out: dict[int, int] = {}
@@ -215,7 +219,7 @@ def _network(p: FloatArray, u: float, F: float) -> float:
 def _h2_step(p: FloatArray, s: FloatArray, F: float) -> float:
     """Load branch H2[F] (8) with weights at the lagged load rate; commits the H2 operators."""
     n2 = int(p[P_N2])
-    o_r2, o_c2, o_m2 = int(p[P_O_R2]), int(p[P_O_C2]), int(p[P_O_M2])
+    o_r2, o_c2, o_m2, o_q2 = int(p[P_O_R2]), int(p[P_O_C2]), int(p[P_O_M2]), int(p[P_O_Q2])
     fd = _clamp(s[S_FDOT], p[P_FD_LO], p[P_FD_HI])
     fv = F - p[P_F0]
     base = S_HEADER + int(p[P_N1])
@@ -223,7 +227,7 @@ def _h2_step(p: FloatArray, s: FloatArray, F: float) -> float:
     for i in range(n2):
         y = _play(s[base + i], fv, p[o_r2 + i])
         s[base + i] = y
-        acc += (p[o_c2 + i] + p[o_m2 + i] * fd) * y
+        acc += (p[o_c2 + i] + p[o_m2 + i] * fd + p[o_q2 + i] * abs(fd)) * y
     return acc
 
 
@@ -249,7 +253,7 @@ def crpi_step(p: FloatArray, s: FloatArray, u: float, F: float, dt: float) -> fl
     which is what lets the inverse be exact. Commits the operator states.
     """
     n1, m = int(p[P_N1]), int(p[P_M])
-    o_r1, o_b1, o_k1 = int(p[P_O_R1]), int(p[P_O_B1]), int(p[P_O_K1])
+    o_r1, o_b1, o_k1, o_q1 = int(p[P_O_R1]), int(p[P_O_B1]), int(p[P_O_K1]), int(p[P_O_Q1])
     o_bp, o_sig = int(p[P_O_BP]), int(p[P_O_SIG])
     if F != F:
         F = p[P_F0]
@@ -259,7 +263,7 @@ def crpi_step(p: FloatArray, s: FloatArray, u: float, F: float, dt: float) -> fl
     for i in range(n1):
         y = _play(s[S_HEADER + i], v, p[o_r1 + i])
         s[S_HEADER + i] = y
-        h += (p[o_b1 + i] + p[o_k1 + i] * ud) * y
+        h += (p[o_b1 + i] + p[o_k1 + i] * ud + p[o_q1 + i] * abs(ud)) * y
     z = deadzone_eval(p[o_bp : o_bp + m], p[o_sig : o_sig + m + 1], h) + p[P_OFFSET]
     if p[P_HAS_H2] > 0.5:
         z += _h2_step(p, s, F)
@@ -293,17 +297,17 @@ def _pi_inverse(p: FloatArray, s: FloatArray, target_h: float) -> float:
     exact even when the weights change with the rate. Returns v = u − u0 (V); does not commit.
     """
     n1 = int(p[P_N1])
-    o_r1, o_b1, o_k1 = int(p[P_O_R1]), int(p[P_O_B1]), int(p[P_O_K1])
+    o_r1, o_b1, o_k1, o_q1 = int(p[P_O_R1]), int(p[P_O_B1]), int(p[P_O_K1]), int(p[P_O_Q1])
     ud = _clamp(s[S_UDOT], p[P_UD_LO], p[P_UD_HI])
     total = 0.0
     for j in range(n1):
-        total += (p[o_b1 + j] + p[o_k1 + j] * ud) * s[S_HEADER + j]
+        total += (p[o_b1 + j] + p[o_k1 + j] * ud + p[o_q1 + j] * abs(ud)) * s[S_HEADER + j]
     W_prev = 0.0
     prefix_wy = 0.0  # Σ_{j≤i} w_j y_j
     prefix_wr = 0.0  # Σ_{j≤i} w_j r_j
     v = 0.0
     for i in range(n1):
-        w = p[o_b1 + i] + p[o_k1 + i] * ud
+        w = p[o_b1 + i] + p[o_k1 + i] * ud + p[o_q1 + i] * abs(ud)
         W = W_prev + w
         r = p[o_r1 + i]
         y = s[S_HEADER + i]
@@ -329,7 +333,7 @@ def crpi_inverse_step(p: FloatArray, s: FloatArray, z: float, F: float, dt: floa
     for the PI/RDPI kinds and within the fixed-point tolerance with a coupling network.
     """
     n1, m = int(p[P_N1]), int(p[P_M])
-    o_r1, o_b1, o_k1 = int(p[P_O_R1]), int(p[P_O_B1]), int(p[P_O_K1])
+    o_r1, o_b1, o_k1, o_q1 = int(p[P_O_R1]), int(p[P_O_B1]), int(p[P_O_K1]), int(p[P_O_Q1])
     o_bp, o_sig, o_sb = int(p[P_O_BP]), int(p[P_O_SIG]), int(p[P_O_SB])
     if F != F:
         F = p[P_F0]
@@ -359,7 +363,7 @@ def crpi_inverse_step(p: FloatArray, s: FloatArray, z: float, F: float, dt: floa
     for i in range(n1):
         y = _play(s[S_HEADER + i], v, p[o_r1 + i])
         s[S_HEADER + i] = y
-        hh += (p[o_b1 + i] + p[o_k1 + i] * ud) * y
+        hh += (p[o_b1 + i] + p[o_k1 + i] * ud + p[o_q1 + i] * abs(ud)) * y
     _commit_rates(p, s, u, F, dt)
     s[S_H1] = hh
     s[S_Z] = z
@@ -384,6 +388,7 @@ def rdpi_batch(
     r: FloatArray,
     b: FloatArray,
     k: FloatArray,
+    q: FloatArray,
     center: float,
     tau: float,
     rate_lo: float,
@@ -393,7 +398,7 @@ def rdpi_batch(
     x: FloatArray,
     out: FloatArray,
 ) -> float:
-    """Rate-dependent PI (4) over a whole signal: Σ (b_i + k_i·ẋ)·F_{r_i}[x − center] into ``out``;
+    """Rate-dependent PI (4) over a whole signal: Σ (b_i + k_i·ẋ + q_i·|ẋ|)·F_{r_i}[x − center] into ``out``;
     ``y`` is the operator state (updated); returns the final filtered rate."""
     n = r.shape[0]
     xdot = 0.0
@@ -404,7 +409,7 @@ def rdpi_batch(
         for i in range(n):
             yi = _play(y[i], v, r[i])
             y[i] = yi
-            acc += (b[i] + k[i] * xd) * yi
+            acc += (b[i] + k[i] * xd + q[i] * abs(xd)) * yi
         out[t_i] = acc
         if t_i > 0:
             xdot = rate_update(x[t_i], x[t_i - 1], xdot, t[t_i] - t[t_i - 1], tau)
@@ -414,22 +419,17 @@ def rdpi_batch(
 # ----------------------------------------------------------------------------------------- design rows
 @numba.njit(cache=True)
 def cumulative_design(
-    r: FloatArray,
-    v: FloatArray,
-    rows: NDArray[np.int64],
-    lam: FloatArray,
-    split: bool,
-    out: FloatArray,
-    col0: int,
+    r: FloatArray, v: FloatArray, rows: NDArray[np.int64], basis: FloatArray, out: FloatArray, col0: int
 ) -> None:
     """Regressors of H1 in cumulative-weight form, written for the selected rows only.
 
     The play operators (1) run over the whole signal v from the virgin state; at each row in ``rows``
-    (increasing sample indices) D_i = y_i − y_{i+1} (y_n ≡ 0) is written, so that Σ w_i y_i = Σ W_i D_i.
-    With ``split`` the columns are D_i·(1 − λ) then D_i·λ (λ = ``lam`` per row), the regressors of W at the
-    two ends of the rate range. ``out`` row k receives selected row k, from column ``col0``.
+    (increasing sample indices) D_i = y_i − y_{i+1} (y_n ≡ 0) is formed, so that Σ w_i y_i = Σ W_i D_i, and
+    D_i·basis[k, j] is written to column col0 + j·n + i: with basis functions of the rate (hat functions
+    at the knots of the rate range) the unknowns are the cumulative weights W at those knots.
     """
     n = r.shape[0]
+    nb = basis.shape[1]
     y = np.zeros(n)
     k = 0
     nrows = rows.shape[0]
@@ -442,11 +442,8 @@ def cumulative_design(
         if t == rows[k]:
             for i in range(n):
                 d = y[i] - y[i + 1] if i + 1 < n else y[i]
-                if split:
-                    out[k, col0 + i] = d * (1.0 - lam[k])
-                    out[k, col0 + n + i] = d * lam[k]
-                else:
-                    out[k, col0 + i] = d
+                for j in range(nb):
+                    out[k, col0 + j * n + i] = d * basis[k, j]
             k += 1
 
 
@@ -454,8 +451,10 @@ def cumulative_design(
 def product_design(
     r: FloatArray, v: FloatArray, rows: NDArray[np.int64], mult: FloatArray, out: FloatArray, col0: int
 ) -> None:
-    """Regressors of a rate-dependent PI in plain form for the selected rows: y_i, then y_i·mult (per row)."""
+    """Regressors of a rate-dependent PI in plain form for the selected rows: y_i, then y_i·mult[k, j]
+    for each column j of ``mult`` (one row per selected row)."""
     n = r.shape[0]
+    nm = mult.shape[1]
     y = np.zeros(n)
     k = 0
     nrows = rows.shape[0]
@@ -468,5 +467,6 @@ def product_design(
         if t == rows[k]:
             for i in range(n):
                 out[k, col0 + i] = y[i]
-                out[k, col0 + n + i] = y[i] * mult[k]
+                for j in range(nm):
+                    out[k, col0 + (j + 1) * n + i] = y[i] * mult[k, j]
             k += 1

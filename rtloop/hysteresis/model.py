@@ -83,7 +83,8 @@ class HysteresisModel:
         p[K.P_TOL] = self.inverse_tol_v
         p[K.P_US] = p[K.P_FS] = 1.0
         o = K.P_HEADER
-        for arr in (h1.thresholds, h1.b, h1.k, S.breakpoints, S.slopes, S.values_at_breakpoints()):
+        assert h1.q is not None
+        for arr in (h1.thresholds, h1.b, h1.k, h1.q, S.breakpoints, S.slopes, S.values_at_breakpoints()):
             p[o : o + arr.size] = arr
             o += arr.size
         if h2 is not None:
@@ -91,7 +92,8 @@ class HysteresisModel:
             p[K.P_F0] = h2.center
             p[K.P_TAU_F] = h2.rate_tau_s
             p[K.P_FD_LO], p[K.P_FD_HI] = h2.rate_range
-            for arr in (h2.thresholds, h2.b, h2.k):
+            assert h2.q is not None
+            for arr in (h2.thresholds, h2.b, h2.k, h2.q):
                 p[o : o + arr.size] = arr
                 o += arr.size
         if net is not None:

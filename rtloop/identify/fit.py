@@ -5,9 +5,10 @@ Stages:
 1. thresholds by (11) (:func:`rtloop.identify.thresholds.thresholds`);
 2. the weights by bounded least squares (12). The H1 weights are solved for in cumulative form
    W_i = Σ_{j≤i} w_j, so that "every W_i > 0" — the condition for the inverse (27)–(29) to exist — is a
-   simple lower bound. For the rate-dependent weights (3) the unknowns are W_i at the two ends of the
-   rate range seen in the data (W is linear in the rate, so positive at both ends means positive on the
-   whole range); the load branch H2 (8) and the offset are unbounded;
+   simple lower bound. For the rate-dependent weights w = b + k·u̇ + q·|u̇| (3, extended) the unknowns are
+   W_i at three knots of the (symmetric) rate range, −R, 0 and R, with hat functions between them (W is
+   piecewise linear in the rate with its knot at 0, so positive at the knots means positive on the whole
+   range); the load branch H2 (8) and the offset are unbounded;
 3. the asymmetric output operator S (:mod:`rtloop.hysteresis.output`) by bounded nonlinear least squares
    (trust-region reflective, analytic Jacobian) jointly with the weights, on a decimated subset of the
    rows, started from stage 2;
@@ -55,7 +56,7 @@ class FitOptions:
     network_method: TrainMethod = "lbfgs"
     network_iterations: int = 400
     seed: int = 0
-    max_refine_rows: int = 20_000
+    max_refine_rows: int = 10_000
     max_network_rows: int = 8_000
 
 
@@ -92,12 +93,16 @@ def _lagged(t: FloatArray, x: FloatArray, tau: float) -> FloatArray:
 
 
 def _rate_range(values: list[FloatArray]) -> tuple[float, float]:
-    lo = min(float(np.min(v)) for v in values)
-    hi = max(float(np.max(v)) for v in values)
-    span = hi - lo
-    if not span > 0:
-        return (lo - 1.0, hi + 1.0)
-    return (lo - 0.05 * span, hi + 0.05 * span)
+    """The symmetric rate range (−R, R) the weights are identified on: 5 % beyond the largest |rate| seen."""
+    big = max(float(np.max(np.abs(v))) for v in values)
+    R = 1.05 * big if big > 0 else 1.0
+    return (-R, R)
+
+
+def _hat_basis(rate: FloatArray, R: float) -> FloatArray:
+    """Hat functions of the rate at the knots −R, 0, R (columns), rate clamped to [−R, R]."""
+    x = np.clip(rate, -R, R) / R
+    return np.column_stack([np.maximum(-x, 0.0), 1.0 - np.abs(x), np.maximum(x, 0.0)])
 
 
 def _decimate(n: int, most: int) -> NDArray[np.intp]:
@@ -128,22 +133,22 @@ class _Problem:
         self.fd_lo, self.fd_hi = fd_range
         self.fd_scale = max(abs(self.fd_lo), abs(self.fd_hi), 1e-12)
         self.n1 = r1.size
-        split = kind != "pi"
-        self.p1 = self.n1 * (2 if split else 1)
+        self.n_knots = 1 if kind == "pi" else 3
+        self.p1 = self.n1 * self.n_knots
         n2 = r2.size if (kind == "crpi" and r2 is not None) else 0
-        self.p2 = 1 + 2 * n2
+        self.p2 = 1 + 3 * n2
         n_rows = sum(d.rows.size for d in designs)
         self.A = np.zeros((n_rows, self.p1 + self.p2))
         at = 0
         for d in designs:
             block = self.A[at : at + d.rows.size]
-            lam = (np.clip(d.rate_u, self.ud_lo, self.ud_hi) - self.ud_lo) / (self.ud_hi - self.ud_lo)
-            K.cumulative_design(r1, d.v, d.rows, lam, split, block, 0)
+            basis = np.ones((d.rows.size, 1)) if kind == "pi" else _hat_basis(d.rate_u, self.ud_hi)
+            K.cumulative_design(r1, d.v, d.rows, basis, block, 0)
             block[:, self.p1] = 1.0
             if n2:
                 assert r2 is not None and d.fv is not None and d.rate_f is not None
                 fd = np.clip(d.rate_f, self.fd_lo, self.fd_hi) / self.fd_scale
-                K.product_design(r2, d.fv, d.rows, fd, block, self.p1 + 1)
+                K.product_design(r2, d.fv, d.rows, np.column_stack([fd, np.abs(fd)]), block, self.p1 + 1)
             at += d.rows.size
         self.G1 = self.A[:, : self.p1]
         self.G2 = self.A[:, self.p1 :]
@@ -158,7 +163,7 @@ class _Problem:
         upper = np.full(self.p1 + self.p2, np.inf)
         # A tiny penalty on successive differences of W pins the weights of operators the data never
         # moves (their columns are zero) to their neighbours instead of leaving them arbitrary.
-        blocks = 1 if self.kind == "pi" else 2
+        blocks = self.n_knots
         rows = []
         for blk in range(blocks):
             for i in range(1, self.n1):
@@ -248,18 +253,28 @@ class _Problem:
 
 
 def _h1_from_theta(
-    theta1: FloatArray, kind: ModelKind, r1: FloatArray, center: float, tau: float, ud: tuple[float, float]
+    theta1: FloatArray,
+    kind: ModelKind,
+    r1: FloatArray,
+    center: float,
+    tau: float,
+    ud: tuple[float, float],
 ) -> RateDependentPI:
+    """H1 from the solved cumulative weights: W at one knot (pi) or at −R, 0, R (P, M, Q)."""
     n = r1.size
     if kind == "pi":
         W = theta1
         b = np.r_[W[0], np.diff(W)]
         return RateDependentPI(r1, b, np.zeros(n), center, tau, ud)
-    P, Q = theta1[:n], theta1[n:]
-    lo, hi = ud
-    Kc = (Q - P) / (hi - lo)
-    Bc = P - Kc * lo
-    return RateDependentPI(r1, np.r_[Bc[0], np.diff(Bc)], np.r_[Kc[0], np.diff(Kc)], center, tau, ud)
+    P, M, Q = theta1[:n], theta1[n : 2 * n], theta1[2 * n :]
+    R = ud[1]
+    # W(ρ) = M + (Q − P)/(2R)·ρ + ((P + Q)/2 − M)/R·|ρ|: equal to P, M, Q at −R, 0, R
+    Bc, Kc, Qc = M, (Q - P) / (2.0 * R), (0.5 * (P + Q) - M) / R
+
+    def diff(c: FloatArray) -> FloatArray:
+        return np.r_[c[0], np.diff(c)]
+
+    return RateDependentPI(r1, diff(Bc), diff(Kc), center, tau, ud, diff(Qc))
 
 
 def _prepare(
@@ -351,7 +366,8 @@ def _fit_kind(
         n2 = r2.size
         c = theta2[1 : 1 + n2]
         m = theta2[1 + n2 : 1 + 2 * n2] / prob.fd_scale
-        h2 = RateDependentPI(r2, c, m, f0, opts.rate_tau_s, fd)
+        q = theta2[1 + 2 * n2 : 1 + 3 * n2] / prob.fd_scale
+        h2 = RateDependentPI(r2, c, m, f0, opts.rate_tau_s, fd, q)
     model = HysteresisModel(kind, h1, S, h2, net, offset)
     model.check_invertible()
     return model
