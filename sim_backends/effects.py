@@ -47,12 +47,15 @@ BASE_COLUMNS: tuple[str, ...] = ("t_s", "u_v", "x_um")
 
 @dataclass(frozen=True)
 class FitParam:
-    """One parameter a fit may vary: its field name, bounds (in its unit) and whether to search in log."""
+    """One parameter a fit may vary: its field name, bounds (in its unit), whether to search in log, and
+    whether the plant's output is linear in it given every other parameter (``linear``: a fit solves it by
+    bounded least squares with the hysteresis weights instead of searching it)."""
 
     name: str
     lo: float
     hi: float
     log: bool = False
+    linear: bool = False
 
     def to_unit(self, value: float) -> float:
         """``value`` mapped to [0, 1] over the bounds (log-scaled when ``log``)."""
@@ -82,6 +85,10 @@ class Effect:
     fit: tuple[FitParam, ...]
     sampler: Sampler
     description: str
+    absorbed_by_calibration: bool = False
+    """The effect's parameters are a reparameterisation of a twin's own gain and zero: a twin whose
+    hysteresis is refitted (its weights and zero) reproduces the effect exactly, so the effect can only be
+    told apart from the twin as configured, never from a calibrated one."""
 
     def sample(self, rng: np.random.Generator) -> EffectParams:
         """Random physically plausible parameters, switched on."""
@@ -197,7 +204,7 @@ EFFECTS: dict[str, Effect] = {
             "hysteresis",
             BASE_COLUMNS,
             (
-                FitParam("half_width_um_per_kv_s", 0.005, 2.0, log=True),
+                FitParam("half_width_um_per_kv_s", 0.005, 2.0, log=True, linear=True),
                 FitParam("threshold_v", 0.2, 50.0, log=True),
                 FitParam("rate_tau_s", 1e-4, 0.1, log=True),
             ),
@@ -211,7 +218,7 @@ EFFECTS: dict[str, Effect] = {
             _LOAD_COLUMNS,
             (
                 FitParam("gain_change_per_kn", -0.8, 0.8),
-                FitParam("compliance_um_per_kn", 0.05, 100.0, log=True),
+                FitParam("compliance_um_per_kn", 0.05, 100.0, log=True, linear=True),
                 FitParam("threshold_n", 0.1, 200.0, log=True),
             ),
             _load_coupling,
@@ -223,7 +230,10 @@ EFFECTS: dict[str, Effect] = {
             "creep",
             BASE_COLUMNS,
             (
-                FitParam("gamma_per_decade", 1e-4, 0.2, log=True),
+                # γ is the effect's size: the reading is close to linear in it, so it is searched on a linear
+                # scale (on a log scale its minimum is a notch a coarse grid steps over); τ_max is held at
+                # the configured value (modes beyond the record act alike)
+                FitParam("gamma_per_decade", 0.0, 0.1),
                 FitParam("tau_min_s", 1e-3, 1.0, log=True),
             ),
             _creep,
@@ -279,7 +289,7 @@ EFFECTS: dict[str, Effect] = {
             "creep",
             BASE_COLUMNS,
             # τ of hundreds of seconds is beyond most records: the fit varies the rate at the given τ
-            (FitParam("rate_um_per_s", -0.5, 0.5),),
+            (FitParam("rate_um_per_s", -0.5, 0.5, linear=True),),
             _thermal_drift,
             "slow input-independent drift of the displacement",
         ),
@@ -294,6 +304,8 @@ EFFECTS: dict[str, Effect] = {
             ),
             _sensor_gain_offset,
             "a gain and offset error of the displacement sensor",
+            # x_read = (1 + g)·x + o: the hysteresis weights scale with (1 + g), the zero takes o
+            absorbed_by_calibration=True,
         ),
     )
 }

@@ -1,1 +1,2 @@
-"""The sim-to-real gap: where it lies, which unmodelled effect causes it, how far adding it shrinks it."""
+"""The sim-to-real gap: where the twin and the data disagree, which unmodelled effect explains it, and how
+much of the gap it closes on held-out data (DESIGN, Vocabulary of unmodelled effects)."""

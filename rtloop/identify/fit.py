@@ -21,6 +21,7 @@ inside the window enter the objective.
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -277,8 +278,22 @@ def _h1_from_theta(
     return RateDependentPI(r1, diff(Bc), diff(Kc), center, tau, ud, diff(Qc))
 
 
+Masks = Sequence[NDArray[np.bool_]] | None
+"""Per trace, the samples a fit may use (combined with the window): a held-out split keeps its held-out
+samples out of every fit."""
+
+
+def _rows_mask(tr: Trace, i: int, window: Window | None, masks: Masks) -> NDArray[np.bool_]:
+    mask = tr.window_mask(window)
+    if masks is not None:
+        mask = mask & np.asarray(masks[i], dtype=bool)
+        if not mask.any():
+            raise BadInputError(tr.source, "window", "no samples are left to fit on")
+    return mask
+
+
 def _prepare(
-    traces: list[Trace], window: Window | None, opts: FitOptions, kind: ModelKind
+    traces: list[Trace], window: Window | None, opts: FitOptions, kind: ModelKind, masks: Masks = None
 ) -> tuple[
     list[_Design], FloatArray, float, FloatArray | None, float, tuple[float, float], tuple[float, float]
 ]:
@@ -292,8 +307,8 @@ def _prepare(
         r2 = thresholds(np.concatenate([tr.load() for tr in traces]), opts.n_load_operators, f0)
     designs: list[_Design] = []
     rates_u, rates_f = [], []
-    for tr in traces:
-        rows = np.flatnonzero(tr.window_mask(window)).astype(np.int64)
+    for i, tr in enumerate(traces):
+        rows = np.flatnonzero(_rows_mask(tr, i, window, masks)).astype(np.int64)
         ru = _lagged(tr.t_s, tr.u_v, opts.rate_tau_s)
         rates_u.append(ru)
         d = _Design(
@@ -316,10 +331,15 @@ def _prepare(
 
 
 def _fit_kind(
-    traces: list[Trace], window: Window | None, opts: FitOptions, kind: ModelKind, stages: dict[str, float]
+    traces: list[Trace],
+    window: Window | None,
+    opts: FitOptions,
+    kind: ModelKind,
+    stages: dict[str, float],
+    masks: Masks = None,
 ) -> HysteresisModel:
     t0 = time.perf_counter()
-    designs, r1, u0, r2, f0, ud, fd = _prepare(traces, window, opts, kind)
+    designs, r1, u0, r2, f0, ud, fd = _prepare(traces, window, opts, kind, masks)
     prob = _Problem(designs, kind, r1, r2, ud, fd)
     stages["operators_s"] = time.perf_counter() - t0
     u_span = float(np.ptp(prob.u)) or 1.0
@@ -373,11 +393,14 @@ def _fit_kind(
     return model
 
 
-def score(model: HysteresisModel, traces: list[Trace], window: Window | None) -> ErrorFigures:
-    """The model simulated over each trace from its start, scored on the window samples (pooled)."""
+def score(
+    model: HysteresisModel, traces: list[Trace], window: Window | None, masks: Masks = None
+) -> ErrorFigures:
+    """The model simulated over each trace from its start, scored on the window samples (pooled), within
+    ``masks`` when given."""
     pred, meas = [], []
-    for tr in traces:
-        mask = tr.window_mask(window)
+    for i, tr in enumerate(traces):
+        mask = _rows_mask(tr, i, window, masks)
         z = model.simulate(tr.t_s, tr.u_v, tr.f_n)
         pred.append(z[mask])
         meas.append(tr.x_um[mask])
@@ -392,9 +415,13 @@ def _split_window(traces: list[Trace], window: Window | None) -> tuple[Window, W
 
 
 def identify(
-    traces: list[Trace], window: Window | None = None, options: FitOptions | None = None
+    traces: list[Trace],
+    window: Window | None = None,
+    options: FitOptions | None = None,
+    masks: Masks = None,
 ) -> FitResult:
-    """Identify a CRPI-family model from ``traces`` on ``window`` (t0, t1) in s (None: everything).
+    """Identify a CRPI-family model from ``traces`` on ``window`` (t0, t1) in s (None: everything), using
+    only the samples of ``masks`` (one boolean array per trace) when given.
 
     With ``options.kind`` None the model is chosen: ``crpi`` when a trace carries a load, else the
     better of ``pi`` and ``rdpi`` on the last 30 % of the window after fitting both on the first 70 %
@@ -405,8 +432,10 @@ def identify(
         raise BadInputError("identify", None, "no data given")
     if opts.n_operators < 2:
         raise BadInputError("identify", "--operators", f"expected at least 2, got {opts.n_operators}")
-    for tr in traces:
-        tr.window_mask(window)  # an empty window is bad input, named with its file
+    if masks is not None and len(masks) != len(traces):
+        raise ValueError("masks: one per trace")
+    for i, tr in enumerate(traces):
+        _rows_mask(tr, i, window, masks)  # an empty window is bad input, named with its file
     has_load = any(tr.has_load for tr in traces)
     start = time.perf_counter()
     kind = opts.kind
@@ -425,8 +454,8 @@ def identify(
             fit_w, val_w = _split_window(traces, window)
             scores: dict[str, float] = {}
             for cand in ("pi", "rdpi"):
-                m = _fit_kind(traces, fit_w, opts, cand, {})
-                scores[cand] = score(m, traces, val_w)["rmse_um"]
+                m = _fit_kind(traces, fit_w, opts, cand, {}, masks)
+                scores[cand] = score(m, traces, val_w, masks)["rmse_um"]
             kind = "rdpi" if scores["rdpi"] < 0.98 * scores["pi"] else "pi"
             selection = {
                 "chosen": kind,
@@ -434,11 +463,11 @@ def identify(
                 "heldout_rmse_um": scores,
             }
     stages: dict[str, float] = {}
-    model = _fit_kind(traces, window, opts, kind, stages)
-    metrics = score(model, traces, window)
+    model = _fit_kind(traces, window, opts, kind, stages, masks)
+    metrics = score(model, traces, window, masks)
     data = []
-    for tr in traces:
-        mask = tr.window_mask(window)
+    for i, tr in enumerate(traces):
+        mask = _rows_mask(tr, i, window, masks)
         data.append(
             {
                 "path": tr.source,

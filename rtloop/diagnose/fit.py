@@ -1,0 +1,397 @@
+"""Fitting the twin to the fitting part of the data: its own parameters (calibration) and a candidate
+effect's parameters, by variable projection.
+
+Every evaluation of a parameter set runs the design kernel (:mod:`rtloop.diagnose.design`) once and solves
+the parameters the reading is linear in — the hysteresis weights (Bouc–Wen d, d₂, α·d; CRPI cumulative
+weights W ≥ ε, as ``rtloop identify`` keeps them for the inverse), the effect's linear parameter if it has
+one, the zero — by bounded least squares (:func:`rtloop.identify.lsq.bounded_lsq`) on decimated fitting
+rows. Only the effect's other parameters (one to three, bounded, in the unit space of its
+``sim_backends.effects.FitParam``) are searched: a coarse grid, then a bounded local search (Brent in one
+dimension, Nelder–Mead in more), first on the fitting rows of the first ``SEARCH_SHARE`` of each recording
+(the kernel stops after its last row, so this halves the cost), then polished on all of them.
+
+A Bouc–Wen twin's loop shape β, γ is refitted by Gauss–Newton (shape columns ∂h/∂β, ∂h/∂γ in the design,
+:func:`converge_shape`) in calibration, and to first order inside every candidate evaluation (the shape
+columns are in its least squares), converged again for the candidate's final fit: so an effect that
+calibration alone partly absorbed by bending the loop gets the loop back.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import ValidationError
+from scipy.optimize import minimize, minimize_scalar
+
+from rtloop.diagnose.design import Layout, TwinDesign, config_of, linear_bounds, model_of
+from rtloop.diagnose.replay import Hold, Replay, replay
+from rtloop.diagnose.split import TraceSplit, decimated, split_trace
+from rtloop.diagnose.twin import Twin
+from rtloop.identify.lsq import bounded_lsq
+from rtloop.telemetry.tables import Trace
+from sim_backends.config import BoucWenParams, PlantConfig
+from sim_backends.effects import EFFECTS, Effect, FitParam, with_effect
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+MAX_FIT_ROWS = 24_000
+SEARCH_SHARE = 0.5
+MAX_SEARCH_ROWS = 12_000
+
+
+# ===================================================================================== the data
+@dataclass
+class Dataset:
+    """The recordings with their fine-grid replays, splits and the rows fits solve on."""
+
+    traces: list[Trace]
+    replays: list[Replay]
+    splits: list[TraceSplit]
+    fit_rows: list[IntArray]
+    search_rows: list[IntArray]
+    hold: Hold
+
+    @property
+    def columns(self) -> list[str]:
+        """The data's columns (``f_n`` when some recording carries a load)."""
+        cols = ["t_s", "u_v", "x_um"]
+        if any(tr.has_load for tr in self.traces):
+            cols.append("f_n")
+        return cols
+
+    @property
+    def fit_masks(self) -> list[NDArray[np.bool_]]:
+        """The fitting samples of each recording."""
+        return [s.fit for s in self.splits]
+
+
+def make_dataset(traces: list[Trace], internal_step_s: float, hold: Hold) -> Dataset:
+    """Split and replay ``traces`` for a twin stepping ``internal_step_s``."""
+    splits = [split_trace(tr) for tr in traces]
+    total = sum(int(s.fit.sum()) for s in splits)
+    fit_rows, search_rows = [], []
+    for tr, s in zip(traces, splits, strict=True):
+        share = int(s.fit.sum()) / max(1, total)
+        rows = decimated(s.fit, max(50, int(MAX_FIT_ROWS * share)))
+        fit_rows.append(rows)
+        early = s.fit & (np.arange(len(tr)) < SEARCH_SHARE * len(tr))
+        search_rows.append(decimated(early, max(50, int(MAX_SEARCH_ROWS * share))))
+    replays = [replay(tr, internal_step_s, hold) for tr in traces]
+    return Dataset(traces, replays, splits, fit_rows, search_rows, hold)
+
+
+# ===================================================================================== solving
+@dataclass
+class Solution:
+    """θ of one evaluation, its fitting-row error (sum of squares, µm²) and the layout it belongs to."""
+
+    theta: FloatArray
+    sse: float
+    n_rows: int
+    layout: Layout
+
+
+def _eps(data: Dataset) -> float:
+    """The smallest cumulative CRPI weight (µm/V), as ``rtloop identify`` bounds it."""
+    u = np.concatenate([tr.u_v for tr in data.traces])
+    x = np.concatenate([tr.x_um for tr in data.traces])
+    return 1e-4 * (float(np.ptp(x)) or 1.0) / (float(np.ptp(u)) or 1.0)
+
+
+def solve(
+    data: Dataset,
+    config: PlantConfig,
+    model: Any,
+    linear_effects: Sequence[str] = (),
+    search: bool = False,
+    shape: bool = False,
+) -> Solution:
+    """The least-squares θ of ``config`` (hysteresis reference ``model``) on the fitting rows (the search
+    rows with ``search``); ``shape``: with the Bouc–Wen shape columns (a first-order re-fit of β, γ)."""
+    td = TwinDesign(config, model, linear_effects, shape)
+    lay = td.layout
+    blocks, targets = [], []
+    rows_all = data.search_rows if search else data.fit_rows
+    for tr, rep, rows in zip(data.traces, data.replays, rows_all, strict=True):
+        if rows.size == 0:
+            continue
+        sig = td.signals(rep, rows)
+        X = np.empty((rows.size, lay.n_theta))
+        X[:, :-1] = sig[:, :-1]
+        X[:, -1] = 1.0
+        blocks.append(X)
+        targets.append(tr.x_um[rows] - sig[:, -1])
+    A = np.concatenate(blocks)
+    b = np.concatenate(targets)
+    lo, hi = linear_bounds(lay)
+    penalty = None
+    if lay.family == "crpi":
+        assert lay.model is not None
+        n1 = lay.model.h1.n
+        lo[: lay.knots * n1] = _eps(data)
+        # as identify: a tiny penalty on successive differences of W pins operators the data never moves
+        rows_p = []
+        for blk in range(lay.knots):
+            for i in range(1, n1):
+                row = np.zeros(lay.n_theta)
+                row[blk * n1 + i] = 1.0
+                row[blk * n1 + i - 1] = -1.0
+                rows_p.append(row)
+        if rows_p:
+            g1 = A[:, : lay.knots * n1]
+            energy = float(np.einsum("ij,ij->", g1, g1)) / (lay.knots * n1)
+            penalty = math.sqrt(1e-9 * energy) * np.asarray(rows_p)
+    theta = bounded_lsq(A, b, lo, hi, penalty)
+    r = A @ theta - b
+    return Solution(theta, float(r @ r), int(b.size), lay)
+
+
+def fitted_twin(base: Twin, config: PlantConfig, sol: Solution) -> Twin:
+    """``base`` with the hysteresis, linear effect parameters and zero of ``sol`` applied to ``config``."""
+    lay = sol.layout
+    cfg = config_of(config, lay, sol.theta)
+    model = model_of(lay, sol.theta[: lay.n_core]) if lay.model is not None else None
+    return base.with_config(cfg, float(sol.theta[-1]), model)
+
+
+# ===================================================================================== searching
+Objective = Callable[[FloatArray, bool], float]
+
+
+def _cached(fun: Objective) -> Objective:
+    memo: dict[tuple[bool, tuple[float, ...]], float] = {}
+
+    def f(v: FloatArray, search: bool) -> float:
+        key = (search, tuple(round(float(x), 7) for x in v))
+        if key not in memo:
+            memo[key] = fun(np.clip(np.asarray(v, dtype=float), 0.0, 1.0), search)
+        return memo[key]
+
+    return f
+
+
+def search_unit(
+    fun: Objective, k: int, start: FloatArray | None = None, local_only: bool = False
+) -> FloatArray:
+    """The minimiser of ``fun`` over [0, 1]^k: a grid (9, 5×5, 3×3×3 points; skipped with ``local_only``
+    from ``start``), a bounded local search on the search rows, a short polish on all fitting rows."""
+    if k == 0:
+        return np.zeros(0)
+    f = _cached(fun)
+    if local_only and start is not None:
+        best = np.asarray(start, dtype=float)
+        step = 0.1
+    else:
+        n = {1: 9, 2: 5, 3: 3}.get(k, 3)
+        axes = [np.linspace(0.0, 1.0, n)] * k
+        grid = np.array(np.meshgrid(*axes, indexing="ij")).reshape(k, -1).T
+        if start is not None:
+            grid = np.vstack([grid, np.asarray(start, dtype=float)[None, :]])
+        vals = [f(g, True) for g in grid]
+        best = grid[int(np.argmin(vals))]
+        step = 0.5 / (n - 1)
+    best = _local(f, best, step, True, k)
+    return _local(f, best, 0.25 * step, False, k)
+
+
+def _local(f: Objective, x0: FloatArray, step: float, search: bool, k: int) -> FloatArray:
+    f0 = f(x0, search)
+    scale = f0 if f0 > 0 and math.isfinite(f0) else 1.0
+    if k == 1:
+        lo, hi = max(0.0, float(x0[0]) - step), min(1.0, float(x0[0]) + step)
+        res = minimize_scalar(
+            lambda v: f(np.array([v]), search) / scale,
+            bounds=(lo, hi),
+            method="bounded",
+            options={"xatol": 1e-3 if search else 3e-4, "maxiter": 14 if search else 8},
+        )
+        x = np.array([float(res.x)])
+        return x if f(x, search) <= f0 else x0
+    simplex = [x0] + [np.clip(x0 + step * np.eye(k)[i] * (1 if x0[i] < 0.5 else -1), 0, 1) for i in range(k)]
+    res = minimize(
+        lambda v: f(v, search) / scale,
+        x0,
+        method="Nelder-Mead",
+        bounds=[(0.0, 1.0)] * k,
+        options={
+            "initial_simplex": np.array(simplex),
+            "maxfev": (18 if search else 10) * k,
+            "xatol": 1e-3,
+            "fatol": 1e-7,
+        },
+    )
+    x = np.clip(np.asarray(res.x, dtype=float), 0.0, 1.0)
+    return x if f(x, search) <= f0 else x0
+
+
+# ===================================================================================== calibration
+def calibrate(twin: Twin, data: Dataset) -> tuple[Twin, Solution]:
+    """The twin with its own parameters refitted on the fitting part: the hysteresis weights and the zero
+    (and, for Bouc–Wen, the loop shape β, γ/β); a CRPI model's output operator is re-linearised about the
+    refitted weights until they settle (at most three passes)."""
+    cfg = twin.config
+    if twin.model is not None:
+        ref = twin.model
+        sol = solve(data, cfg, ref)
+        passes = 1 if ref.output.is_identity else 3
+        for _ in range(passes - 1):
+            ref = model_of(sol.layout, sol.theta[: sol.layout.n_core])
+            sol = solve(data, cfg, ref)
+        return fitted_twin(twin, cfg, sol), sol
+    c, sol = converge_shape(data, cfg)
+    return fitted_twin(twin, c, sol), sol
+
+
+def _is_bouc_wen(config: PlantConfig) -> bool:
+    return isinstance(config.hysteresis, BoucWenParams) and config.hysteresis.alpha > 0.0
+
+
+def converge_shape(
+    data: Dataset, config: PlantConfig, linear_effects: Sequence[str] = (), max_iter: int = 8
+) -> tuple[PlantConfig, Solution]:
+    """Gauss–Newton on a Bouc–Wen twin's loop shape β, γ (the other parameters re-solved each time):
+    solve with the shape columns, step, halve the step while the error does not fall. Returns the
+    configuration and its solution without shape columns (what ``config_of`` applies)."""
+    sol = solve(data, config, None, linear_effects)
+    if not _is_bouc_wen(config):
+        return config, sol
+    cur = config
+    for _ in range(max_iter):
+        lin = solve(data, cur, None, linear_effects, shape=True)
+        target = config_of(cur, lin.layout, lin.theta).hysteresis
+        bw = cur.hysteresis
+        assert isinstance(bw, BoucWenParams) and isinstance(target, BoucWenParams)
+        db, dg = target.beta_per_v - bw.beta_per_v, target.gamma_per_v - bw.gamma_per_v
+        lam = 1.0
+        improved = False
+        for _half in range(5):
+            trial_bw = bw.model_copy(
+                update={"beta_per_v": bw.beta_per_v + lam * db, "gamma_per_v": bw.gamma_per_v + lam * dg}
+            )
+            trial = cur.model_copy(update={"hysteresis": trial_bw})
+            ts = solve(data, trial, None, linear_effects)
+            if ts.sse < sol.sse:
+                improved = True
+                break
+            lam *= 0.5
+        if not improved:
+            break
+        rel = max(abs(lam * db) / bw.beta_per_v, abs(lam * dg) / bw.beta_per_v)
+        cur, sol = trial, ts
+        if rel < 1e-5:
+            break
+    return cur, sol
+
+
+# ===================================================================================== candidates
+@dataclass
+class CandidateFit:
+    """An effect fitted on top of a base twin: the twin it makes, its fitted effect parameters, how many
+    it fitted, and its fitting-row error."""
+
+    effect: str
+    twin: Twin
+    params: dict[str, float]
+    n_params: int
+    sse: float
+    basis: str = "calibrated"
+    notes: list[str] = field(default_factory=list)
+
+
+def _with_unit(base: PlantConfig, e: Effect, nonlinear: list[FitParam], v: FloatArray) -> PlantConfig:
+    values: dict[str, float] = {f.name: f.from_unit(float(x)) for f, x in zip(nonlinear, v, strict=True)}
+    for f in e.fit:
+        if f.linear:  # a placeholder inside its bounds: the column's coefficient is solved
+            values[f.name] = f.lo if f.lo > 0 else 0.5 * (f.lo + f.hi)
+    return with_effect(base, e.name, values)
+
+
+def fit_effect(name: str, base: Twin, data: Dataset) -> CandidateFit:
+    """Effect ``name`` added to ``base`` (its own parameters re-solved each time), fitted on the fitting
+    part: its nonlinear parameters searched, the linear one solved."""
+    e = EFFECTS[name]
+    nonlinear = [f for f in e.fit if not f.linear]
+    linear = [name] if any(f.linear for f in e.fit) else []
+
+    bouc_wen = _is_bouc_wen(base.config)
+
+    def objective(v: FloatArray, search: bool) -> float:
+        try:
+            cfg = _with_unit(base.config, e, nonlinear, v)
+        except (ValidationError, ValueError):
+            return math.inf
+        return solve(data, cfg, base.model, linear, search=search, shape=bouc_wen).sse
+
+    best = search_unit(objective, len(nonlinear))
+    cfg = _with_unit(base.config, e, nonlinear, best)
+    if bouc_wen:
+        cfg, sol = converge_shape(data, cfg, linear)
+    else:
+        sol = solve(data, cfg, base.model, linear)
+    tw = fitted_twin(base, cfg, sol)
+    params = {f.name: float(getattr(getattr(tw.config, name), f.name)) for f in e.fit}
+    return CandidateFit(name, tw, params, len(e.fit), sol.sse)
+
+
+def fit_gain_offset(as_configured: Twin, data: Dataset, predictions: list[FloatArray]) -> CandidateFit:
+    """``sensor_gain_offset`` on the twin *as configured* (its own parameters held): x = (1 + g)·x_twin + o
+    is linear in (1 + g, o), solved within the registry's bounds on the fitting rows."""
+    e = EFFECTS["sensor_gain_offset"]
+    fg, fo = (next(f for f in e.fit if f.name == n) for n in ("gain_error", "offset_um"))
+    A = np.concatenate(
+        [np.column_stack([p[r], np.ones(r.size)]) for p, r in zip(predictions, data.fit_rows, strict=True)]
+    )
+    b = np.concatenate([tr.x_um[r] for tr, r in zip(data.traces, data.fit_rows, strict=True)])
+    theta = bounded_lsq(A, b, np.array([1.0 + fg.lo, fo.lo]), np.array([1.0 + fg.hi, fo.hi]))
+    g, o = float(theta[0] - 1.0), float(theta[1])
+    cfg = with_effect(as_configured.config, "sensor_gain_offset", {"gain_error": g, "offset_um": o})
+    tw = as_configured.with_config(cfg, 0.0, as_configured.model)
+    r = A @ theta - b
+    return CandidateFit(
+        "sensor_gain_offset", tw, {"gain_error": g, "offset_um": o}, 2, float(r @ r), basis="as_configured"
+    )
+
+
+# ===================================================================================== scoring
+@dataclass
+class Scored:
+    """A twin's residual (prediction − reading, µm) over every sample of every recording, and its
+    held-out figures."""
+
+    residuals: list[FloatArray]
+    predictions: list[FloatArray]
+    heldout_mse: float
+    chunk_mse: FloatArray
+
+    @property
+    def heldout_rmse_um(self) -> float:
+        """Held-out RMSE (µm)."""
+        return math.sqrt(self.heldout_mse)
+
+
+def score(twin: Twin, data: Dataset) -> Scored:
+    """The twin's held-out error through the plant's own simulation (:meth:`Twin.predict`)."""
+    preds = [twin.predict(rep) for rep in data.replays]
+    res = [p - tr.x_um for p, tr in zip(preds, data.traces, strict=True)]
+    return _scored(res, preds, data)
+
+
+def _scored(res: list[FloatArray], preds: list[FloatArray], data: Dataset) -> Scored:
+    sq = np.concatenate([r[s.held] ** 2 for r, s in zip(res, data.splits, strict=True)])
+    chunks = []
+    offset = 0
+    for r, s in zip(res, data.splits, strict=True):
+        ids = s.chunk[s.held]
+        e2 = r[s.held] ** 2
+        uniq, inv = np.unique(ids, return_inverse=True)
+        sums = np.bincount(inv, weights=e2)
+        counts = np.bincount(inv)
+        chunks.append(sums / counts)
+        offset += uniq.size
+    return Scored(res, preds, float(np.mean(sq)) if sq.size else math.nan, np.concatenate(chunks))

@@ -1,0 +1,426 @@
+"""``rtloop diagnose``: the sim-to-real gap of recorded data against a twin.
+
+1. **Split** every recording into fitting and held-out time blocks (:mod:`rtloop.diagnose.split`).
+2. **Gap**: held-out RMSE of the twin as configured, of the twin with its own parameters refitted on the
+   fitting part (calibrated: what remains is structural), and the noise floor
+   (:mod:`rtloop.diagnose.noise`), all in µm.
+3. **Where**: the calibrated twin's held-out residual by band, region and time
+   (:mod:`rtloop.diagnose.where`).
+4. **Which**: every effect of the vocabulary the data can reveal is added in turn to the calibrated twin,
+   fitted on the fitting part (:func:`rtloop.diagnose.fit.fit_effect`) and scored held out. Definitions:
+
+   - *gap closed* by a candidate = (MSE_before − MSE_candidate) / (MSE_before − floor²) · 100 %: the share
+     of the gap *above the noise floor*, in mean squared error (squares add for independent parts; RMSEs do
+     not), MSE_before being the calibrated twin's;
+   - *penalty*: candidates are ranked by gap closed − ``PENALTY_PCT`` percentage points per fitted
+     parameter of the effect;
+   - *significant*: the candidate closes at least ``MIN_CLOSED_PCT`` % of the gap and lowers the held-out
+     MSE consistently, a one-sided Wilcoxon signed-rank test over the held-out chunks (about 0.1 s each)
+     giving p < ``P_MAX``;
+   - the structural gap itself is significant when the calibrated twin's held-out MSE exceeds floor² by
+     more than ``MIN_EXCESS`` (its RMSE by about 10 %). Without a significant structural gap, or without
+     a significant candidate, the answer is that the twin has no significant structural gap — not the least
+     bad effect;
+   - a second (third) effect is added while one still closes a significant part of the gap that remains,
+     judged the same way against the twin with the effects chosen so far.
+
+   An effect the data cannot reveal is reported as not identifiable: one needing a column the data lacks
+   (``load_coupling`` without ``f_n``), and one a calibrated twin absorbs exactly
+   (``sensor_gain_offset``: the weights take the gain, the zero the offset) when the twin was itself
+   identified on this data. For a configured twin (rig or model file) such an effect is judged against the
+   twin *as configured* instead: when there is no structural gap but the as-configured twin is
+   significantly off, and the effect on the as-configured twin closes at least ``PARAMETRIC_CLOSED_PCT`` %
+   of that gap, it is the answer (it cannot be told from a mis-set stack gain and zero).
+5. **How far**: held-out RMSE before (calibrated; as configured for the last case) and after the chosen
+   effects, the share of the gap closed (as above: *shrink*), the fitted parameters with their units.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.stats import wilcoxon
+
+from rtloop.diagnose.fit import (
+    CandidateFit,
+    Dataset,
+    Scored,
+    calibrate,
+    fit_effect,
+    fit_gain_offset,
+    make_dataset,
+    score,
+)
+from rtloop.diagnose.noise import NoiseFloor, noise_floor
+from rtloop.diagnose.replay import Hold
+from rtloop.diagnose.split import describe, split_trace
+from rtloop.diagnose.twin import Twin, make_twin, replay_zero_um
+from rtloop.diagnose.where import Place, dominant, localise
+from rtloop.errors import BadInputError
+from rtloop.telemetry.tables import Trace
+from sim_backends.config import EFFECT_NAMES
+from sim_backends.effects import EFFECTS
+
+FloatArray = NDArray[np.float64]
+
+MIN_EXCESS = 0.2
+MIN_CLOSED_PCT = 20.0
+P_MAX = 1e-3
+PENALTY_PCT = 2.0
+PARAMETRIC_CLOSED_PCT = 80.0
+MAX_EFFECTS = 3
+MIN_SAMPLES = 400
+
+DEFINITIONS = {
+    "gap_closed_pct": "(MSE_before - MSE_candidate) / (MSE_before - noise_floor^2) * 100: the share of the "
+    "gap above the noise floor, in mean squared error on the held-out part",
+    "penalty": f"candidates are ranked by gap_closed_pct - {PENALTY_PCT:g} points per fitted effect "
+    "parameter",
+    "significant": f"closes >= {MIN_CLOSED_PCT:g} % of the gap and lowers the held-out MSE "
+    f"consistently: one-sided Wilcoxon signed-rank test over held-out chunks, p < {P_MAX:g}",
+    "structural_gap": f"significant when the calibrated twin's held-out MSE exceeds noise_floor^2 by more "
+    f"than {100 * MIN_EXCESS:g} %",
+    "shrink_pct": "gap_closed_pct of the chosen effects together, against the twin before them",
+}
+
+
+@dataclass
+class Options:
+    """Settings of a diagnosis: the twin (``--twin``), how recorded inputs are replayed, which effects to
+    try (default: the whole vocabulary), at most how many to chain, a progress bar."""
+
+    twin: str | Twin = "pi"
+    hold: Hold = "spline"
+    effects: Sequence[str] | None = None
+    max_effects: int = MAX_EFFECTS
+    progress: bool = True
+
+
+@dataclass
+class Candidate:
+    """A fitted and scored candidate."""
+
+    fit: CandidateFit
+    scored: Scored
+    gap_closed_pct: float
+    p_value: float
+    round: int
+
+    @property
+    def penalised_pct(self) -> float:
+        """Gap closed minus the parameter penalty."""
+        return self.gap_closed_pct - PENALTY_PCT * self.fit.n_params
+
+    @property
+    def significant(self) -> bool:
+        """See :data:`DEFINITIONS`."""
+        return self.gap_closed_pct >= MIN_CLOSED_PCT and self.p_value < P_MAX
+
+    def as_dict(self) -> dict[str, Any]:
+        """The JSON form (``params`` in the units their names carry)."""
+        return {
+            "effect": self.fit.effect,
+            "heldout_rmse_um": self.scored.heldout_rmse_um,
+            "gap_closed_pct": self.gap_closed_pct,
+            "params": self.fit.params,
+            "units": {k: unit_of(self.fit.effect, k) for k in self.fit.params},
+            "n_params": self.fit.n_params,
+            "penalised_pct": self.penalised_pct,
+            "p_value": self.p_value,
+            "significant": self.significant,
+            "round": self.round,
+            "against": self.fit.basis,
+        }
+
+
+def unit_of(effect_name: str, field_name: str) -> str:
+    """The unit of an effect parameter, from its description's last parenthesis ('' when unitless)."""
+    desc = EFFECTS[effect_name].params.model_fields[field_name].description or ""
+    if desc.endswith(")") and "(" in desc:
+        depth, i = 0, len(desc) - 1
+        while i >= 0:
+            depth += desc[i] == ")"
+            depth -= desc[i] == "("
+            if depth == 0:
+                return desc[i + 1 : -1]
+            i -= 1
+    return ""
+
+
+def gap_closed(before: float, after: float, floor_mse: float) -> float:
+    """(before − after) / (before − floor²) · 100, MSEs in µm²."""
+    den = before - floor_mse
+    if not den > 1e-300:
+        den = max(before, 1e-300)
+    return 100.0 * (before - after) / den
+
+
+def paired_p(before: Scored, after: Scored) -> float:
+    """One-sided Wilcoxon signed-rank p-value that ``after`` has lower held-out chunk MSEs."""
+    d = before.chunk_mse - after.chunk_mse
+    if d.size < 5 or not np.any(d != 0):
+        return 1.0
+    return float(wilcoxon(d, alternative="greater").pvalue)
+
+
+def check_traces(traces: list[Trace]) -> None:
+    """Recordings long enough to split (bad input names the file)."""
+    if not traces:
+        raise BadInputError("--real", None, "expected at least one recording")
+    for tr in traces:
+        if len(tr) < MIN_SAMPLES:
+            raise BadInputError(tr.source, None, f"expected at least {MIN_SAMPLES} samples, got {len(tr)}")
+        d = np.diff(tr.t_s)
+        if float(np.max(d)) > 1.5 * float(np.median(d)) + 1e-12:
+            i = int(np.argmax(d)) + 1
+            raise BadInputError(tr.source, f"line {i + 2}", "expected evenly spaced samples (a gap in t_s)")
+
+
+def _progress(total: int, on: bool) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc="diagnose", unit="fit", disable=None if on else True, leave=False)
+
+
+def diagnose(traces: list[Trace], options: Options | None = None) -> dict[str, Any]:
+    """The whole diagnosis as one JSON-ready object (see the module docstring), with ``text`` for people."""
+    opts = options or Options()
+    start = time.perf_counter()
+    check_traces(traces)
+    splits = [split_trace(tr) for tr in traces]
+    twin = opts.twin if isinstance(opts.twin, Twin) else make_twin(opts.twin, traces, [s.fit for s in splits])
+    data = make_dataset(traces, twin.config.internal_step_s, opts.hold)
+    if "f_n" in data.columns and twin.kind == "rig":
+        twin.zero_um = replay_zero_um(twin.config)
+
+    vocabulary = list(opts.effects) if opts.effects is not None else list(EFFECT_NAMES)
+    in_twin = [n for n in vocabulary if getattr(twin.config, n).enabled]
+    not_identifiable: list[dict[str, str]] = []
+    structural: list[str] = []
+    parametric: list[str] = []
+    for n in vocabulary:
+        e = EFFECTS[n]
+        if n in in_twin:
+            continue
+        if not e.identifiable(data.columns):
+            missing = [c for c in e.needs if c not in data.columns]
+            not_identifiable.append({"effect": n, "reason": f"needs the {', '.join(missing)} column"})
+        elif e.absorbed_by_calibration and twin.kind == "identified":
+            not_identifiable.append(
+                {
+                    "effect": n,
+                    "reason": "the twin was identified on this data: its weights and zero absorb it",
+                }
+            )
+        elif e.absorbed_by_calibration:
+            parametric.append(n)
+        else:
+            structural.append(n)
+
+    bar = _progress(2 + len(structural) + len(parametric), opts.progress)
+    s0 = score(twin, data)
+    cal, _ = calibrate(twin, data)
+    s1 = score(cal, data)
+    bar.update(2)
+    floor = noise_floor(traces, s1.residuals, splits)
+    f2 = floor.floor_um**2
+    structural_gap = s1.heldout_mse > (1.0 + MIN_EXCESS) * f2
+
+    candidates: list[Candidate] = []
+    chosen: list[Candidate] = []
+    base, base_score = cal, s1
+    pool = list(structural)
+    for rnd in range(1, max(1, opts.max_effects) + 1):
+        if not pool:
+            break
+        if rnd > 1 and not base_score.heldout_mse > (1.0 + MIN_EXCESS) * f2:
+            break
+        round_c = []
+        for n in pool:
+            cf = fit_effect(n, base, data)
+            sc = score(cf.twin, data)
+            c = Candidate(
+                cf, sc, gap_closed(base_score.heldout_mse, sc.heldout_mse, f2), paired_p(base_score, sc), rnd
+            )
+            round_c.append(c)
+            bar.update(1)
+        if rnd > 1:
+            bar.total = (bar.total or 0) + len(pool)
+        candidates += round_c
+        good = [c for c in round_c if c.significant] if (structural_gap or rnd > 1) else []
+        if not good:
+            break
+        best = max(good, key=lambda c: c.penalised_pct)
+        chosen.append(best)
+        base, base_score = best.fit.twin, best.scored
+        pool = [n for n in pool if n != best.fit.effect]
+
+    param_c: list[Candidate] = []
+    for _ in parametric:  # sensor_gain_offset, the one effect calibration absorbs
+        cf = fit_gain_offset(twin, data, s0.predictions)
+        sc = score(cf.twin, data)
+        param_c.append(Candidate(cf, sc, gap_closed(s0.heldout_mse, sc.heldout_mse, f2), paired_p(s0, sc), 1))
+        bar.update(1)
+    bar.close()
+    candidates += param_c
+
+    basis = "calibrated"
+    before = s1
+    if chosen:
+        after = chosen[-1].scored
+        effects = [c.fit.effect for c in chosen]
+    else:
+        effects = []
+        after = s1
+        as_conf_gap = s0.heldout_mse > (1.0 + MIN_EXCESS) * f2
+        for c in param_c:
+            if as_conf_gap and c.p_value < P_MAX and c.gap_closed_pct >= PARAMETRIC_CLOSED_PCT:
+                effects, after, before, basis = [c.fit.effect], c.scored, s0, "as_configured"
+                chosen = [c]
+    shrink = gap_closed(before.heldout_mse, after.heldout_mse, f2) if effects else 0.0
+    places = localise(before.residuals, traces, splits)
+    result = _result(
+        traces,
+        splits,
+        twin,
+        cal,
+        data,
+        s0,
+        s1,
+        floor,
+        structural_gap,
+        places,
+        candidates,
+        chosen,
+        effects,
+        before,
+        after,
+        shrink,
+        basis,
+        in_twin,
+        not_identifiable,
+    )
+    result["seconds"] = time.perf_counter() - start
+    result["text"] = format_text(result)
+    return result
+
+
+def _params_of(chosen: list[Candidate]) -> dict[str, dict[str, float]]:
+    return {c.fit.effect: c.fit.params for c in chosen}
+
+
+def _result(
+    traces: list[Trace],
+    splits: list[Any],
+    twin: Twin,
+    cal: Twin,
+    data: Dataset,
+    s0: Scored,
+    s1: Scored,
+    floor: NoiseFloor,
+    structural_gap: bool,
+    places: list[Place],
+    candidates: list[Candidate],
+    chosen: list[Candidate],
+    effects: list[str],
+    before: Scored,
+    after: Scored,
+    shrink: float,
+    basis: str,
+    in_twin: list[str],
+    not_identifiable: list[dict[str, str]],
+) -> dict[str, Any]:
+    if effects:
+        answer = " + ".join(effects)
+    elif structural_gap:
+        answer = "no effect of the vocabulary closes a significant part of the structural gap"
+    elif s0.heldout_mse > (1.0 + MIN_EXCESS) * floor.floor_um**2:
+        answer = "no significant structural gap: the twin's own parameters, refitted, close the gap"
+    else:
+        answer = "no significant structural gap"
+    return {
+        "twin": {"label": twin.label, "kind": twin.kind, "notes": twin.notes},
+        "split": describe(splits, traces),
+        "replay": data.hold,
+        "gap": {
+            "as_configured_rmse_um": s0.heldout_rmse_um,
+            "calibrated_rmse_um": s1.heldout_rmse_um,
+            "noise_floor_um": floor.floor_um,
+            "noise_floor_method": floor.method,
+            "noise_quiescent_um": floor.quiescent_um,
+            "noise_high_frequency_um": floor.high_frequency_um,
+            "structural_gap_significant": structural_gap,
+        },
+        "where": [p.as_dict() for p in places],
+        "where_words": dominant(places),
+        "candidates": [c.as_dict() for c in sorted(candidates, key=lambda c: (c.round, -c.penalised_pct))],
+        "in_twin": in_twin,
+        "not_identifiable": not_identifiable,
+        "verdict": {
+            "effects": effects,
+            "answer": answer,
+            "against": basis,
+            "heldout_rmse_before_um": before.heldout_rmse_um,
+            "heldout_rmse_after_um": after.heldout_rmse_um,
+            "shrink_pct": shrink,
+            "params": _params_of(chosen),
+        },
+        "definitions": DEFINITIONS,
+    }
+
+
+def format_text(r: dict[str, Any]) -> str:
+    """The result for people."""
+    g, v, sp = r["gap"], r["verdict"], r["split"]
+    lines = [
+        f"twin: {r['twin']['label']}",
+        f"split: {sp['fit_samples']} fitting and {sp['heldout_samples']} held-out samples "
+        f"({sp['heldout_share_pct']:.0f} % held out: {sp['method']}); inputs replayed: {r['replay']}",
+        f"gap (held-out RMSE): as configured {g['as_configured_rmse_um']:.4g} µm, calibrated "
+        f"{g['calibrated_rmse_um']:.4g} µm, noise floor {g['noise_floor_um']:.4g} µm "
+        f"({g['noise_floor_method']})"
+        + ("" if g["structural_gap_significant"] else " — no significant structural gap"),
+    ]
+    if r["where_words"]:
+        lines.append("where: " + "; ".join(r["where_words"]))
+    lines.append("candidates (held-out, gap closed above the noise floor, penalised, p):")
+    for c in r["candidates"]:
+        ps = ", ".join(
+            f"{k} {val:.4g}{(' ' + c['units'][k]) if c['units'][k] else ''}" for k, val in c["params"].items()
+        )
+        mark = (
+            "*" if c["effect"] in v["effects"] and c["round"] == v["effects"].index(c["effect"]) + 1 else " "
+        )
+        tag = f" [against the twin {c['against'].replace('_', ' ')}]" if c["against"] != "calibrated" else ""
+        rd = f" (round {c['round']})" if c["round"] > 1 else ""
+        lines.append(
+            f" {mark} {c['effect']:20s} {c['heldout_rmse_um']:.4g} µm  {c['gap_closed_pct']:7.1f} %  "
+            f"{c['penalised_pct']:7.1f}  p={c['p_value']:.1e}{rd}{tag}  [{ps}]"
+        )
+    for n in r["not_identifiable"]:
+        lines.append(f"   {n['effect']:20s} not identifiable: {n['reason']}")
+    for n in r["in_twin"]:
+        lines.append(f"   {n:20s} already in the twin")
+    lines.append(f"verdict: {v['answer']}")
+    if v["effects"]:
+        lines.append(
+            f"  held-out RMSE {v['heldout_rmse_before_um']:.4g} → {v['heldout_rmse_after_um']:.4g} µm "
+            f"(against the twin {v['against'].replace('_', ' ')}); {v['shrink_pct']:.1f} % of the gap above "
+            "the noise floor closed"
+        )
+    lines.append(
+        "definitions: gap closed = (MSE before − MSE after)/(MSE before − floor²); significant: ≥ "
+        f"{MIN_CLOSED_PCT:g} % closed and Wilcoxon p < {P_MAX:g} over held-out chunks; penalty "
+        f"{PENALTY_PCT:g} points per fitted parameter"
+    )
+    lines.append(f"({r.get('seconds', math.nan):.1f} s)")
+    return "\n".join(lines)
+
+
+__all__ = ["DEFINITIONS", "Options", "diagnose", "field", "format_text"]
