@@ -288,8 +288,9 @@ EFFECTS: dict[str, Effect] = {
             ThermalDriftParams,
             "creep",
             BASE_COLUMNS,
-            # τ of hundreds of seconds is beyond most records: the fit varies the rate at the given τ
-            (FitParam("rate_um_per_s", -0.5, 0.5, linear=True),),
+            # the rate is solved (linear); τ is searched too: on a 20 s record a τ of 100 s already bends
+            # the drift by 10 % of its rise, which a fixed τ of 600 s leaves as a residual
+            (FitParam("rate_um_per_s", -0.5, 0.5, linear=True), FitParam("tau_s", 30.0, 3000.0, log=True)),
             _thermal_drift,
             "slow input-independent drift of the displacement",
         ),

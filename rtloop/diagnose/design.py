@@ -10,9 +10,10 @@ equations exactly without restating them. Which entries of each block's state ar
 the block's documented state layout and the effects switched on.
 
 Parameter vector θ of a design (columns in this order): the hysteresis family's (Bouc–Wen: d (µm/V),
-d₂ (µm/V²), α·d (µm/V); CRPI family: the cumulative H1 weights W at each rate knot, then the load
-branch's c, m·F̄, q·F̄), then one coefficient per linear effect column (in the effect's own unit), then
-the twin's zero (µm), which is a constant added to the reading.
+d₂ (µm/V²), α·d (µm/V), with the shape columns α·d·δβ, α·d·δγ; CRPI family: the cumulative H1 weights W
+at each rate knot, then the load branch's c, m·F̄, q·F̄), the stack compliance ratio k_s,configured/k_s
+when the replayed load's path is a column, then one coefficient per linear effect column (in the effect's
+own unit), then the twin's zero (µm), which is a constant added to the reading.
 """
 
 from __future__ import annotations
@@ -229,6 +230,7 @@ class Layout:
     col_rate: int = -1
     col_load: int = -1
     col_drift: int = -1
+    col_loadpath: int = -1
     model: HysteresisModel | None = None
     linear_effects: tuple[str, ...] = ()
     shape: bool = False
@@ -271,10 +273,12 @@ def layout(
     model: HysteresisModel | None,
     linear_effects: Sequence[str] = (),
     shape: bool = False,
+    load_path: bool = False,
 ) -> Layout:
     """The signals of ``config``'s design; ``linear_effects``: enabled effects whose linear parameter is
     solved as a column (the others keep their configured value inside the fixed signal); ``shape``: the
-    Bouc–Wen shape columns."""
+    Bouc–Wen shape columns; ``load_path``: the replayed load's elastic path (x = … − q/k_s) as a column whose
+    coefficient is k_s(configured)/k_s, so the stack's compliance is refitted with the weights."""
     lin = tuple(n for n in linear_effects if getattr(config, n).enabled)
     for n in lin:
         if n not in LINEAR_EFFECTS:
@@ -306,6 +310,9 @@ def layout(
         lo = np.r_[np.full(k * n1, 0.0), np.full(3 * n2, -np.inf)]  # W ≥ eps is set by the fit
         hi = np.full(k * n1 + 3 * n2, np.inf)
         lay = Layout("crpi", k * n1 + 3 * n2, k, cols, model=model, core_lower=lo, core_upper=hi)
+    if load_path:
+        lay.col_loadpath = len(lay.columns)
+        lay.columns.append("compliance_ratio")
     for name in lin:
         idx = len(lay.columns)
         lay.columns.append(linear_param(name))
@@ -324,6 +331,9 @@ def linear_bounds(lay: Layout) -> tuple[FloatArray, FloatArray]:
     caller."""
     lo = [lay.core_lower]
     hi = [lay.core_upper]
+    if lay.col_loadpath >= 0:
+        lo.append(np.array([0.0]))
+        hi.append(np.array([20.0]))
     for name in lay.linear_effects:
         f = next(p for p in effect(name).fit if p.linear)
         lo.append(np.array([f.lo]))
@@ -343,9 +353,10 @@ class TwinDesign:
         model: HysteresisModel | None,
         linear_effects: Sequence[str] = (),
         shape: bool = False,
+        load_path: bool = False,
     ) -> None:
         self.config = config
-        self.layout = layout(config, model, linear_effects, shape and model is None)
+        self.layout = layout(config, model, linear_effects, shape and model is None, load_path)
         lay = self.layout
         h = config.internal_step_s
         amp = Amplifier.from_config(config)
@@ -385,6 +396,7 @@ class TwinDesign:
         core[DK.K_COL_RATE] = lay.col_rate
         core[DK.K_COL_LOAD] = lay.col_load
         core[DK.K_COL_DRIFT] = lay.col_drift
+        core[DK.K_COL_LOADPATH] = lay.col_loadpath
         core[DK.K_NCORE] = lay.n_core
         core[DK.K_NSIG] = lay.n_sig
         self.core = core
@@ -394,6 +406,7 @@ class TwinDesign:
         """The signals at the recorded samples ``samples`` (increasing): rows × n_sig, the fixed signal
         last."""
         rows = np.ascontiguousarray(rep.pick[samples], dtype=np.int64)
+        need = rep.needed(samples)
         out = np.zeros((rows.size, self.layout.n_sig))
         DK.design_run(
             rep.counts,
@@ -405,6 +418,7 @@ class TwinDesign:
             self.ms0,
             self.post.packed,
             rows,
+            need,
             out,
         )
         return out
@@ -433,6 +447,8 @@ def theta_of(config: PlantConfig, lay: Layout, zero_um: float = 0.0) -> FloatArr
             scale = max(abs(h2.rate_range[0]), abs(h2.rate_range[1]), 1e-12)
             assert h2.q is not None
             parts += [h2.b, h2.k * scale, h2.q * scale]
+    if lay.col_loadpath >= 0:
+        parts.append(np.array([1.0]))
     for name in lay.linear_effects:
         parts.append(np.array([float(getattr(getattr(config, name), linear_param(name)))]))
     parts.append(np.array([zero_um]))
@@ -454,12 +470,16 @@ def config_of(config: PlantConfig, lay: Layout, theta: FloatArray) -> PlantConfi
         if lay.shape and ad > 0:
             beta = min(max(bw.beta_per_v + float(core[3]) / ad, 0.2 * bw.beta_per_v, 1e-9), 10.0)
             beta = min(beta, 5.0 * bw.beta_per_v)
-            gamma = min(max(bw.gamma_per_v + float(core[4]) / ad, -beta), beta)
+            gamma = min(max(bw.gamma_per_v + float(core[4]) / ad, -0.95 * beta), 0.95 * beta)
             new.update(beta_per_v=beta, gamma_per_v=gamma)
         update["hysteresis"] = bw.model_copy(update=new)
     else:
         model = model_of(lay, core)
         update["hysteresis"] = CrpiParams(parameters=model.to_dict())
+    if lay.col_loadpath >= 0:
+        ratio = float(theta[lay.col_loadpath])
+        ks = config.mechanics.k_s_n_per_um / ratio if ratio > 0 else 1.0e4
+        update["mechanics"] = config.mechanics.model_copy(update={"k_s_n_per_um": min(max(ks, 0.1), 1.0e4)})
     for name in lay.linear_effects:
         value = float(theta[lay.effect_column(name)])
         update[name] = getattr(config, name).model_copy(update={linear_param(name): value})

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import ValidationError
-from scipy.optimize import minimize, minimize_scalar
+from scipy.optimize import least_squares, minimize, minimize_scalar
 
 from rtloop.diagnose.design import Layout, TwinDesign, config_of, linear_bounds, model_of
 from rtloop.diagnose.replay import Hold, Replay, replay
@@ -43,6 +43,7 @@ IntArray = NDArray[np.int64]
 MAX_FIT_ROWS = 24_000
 SEARCH_SHARE = 0.5
 MAX_SEARCH_ROWS = 12_000
+SHAPE_EDGE = 0.95
 
 
 # ===================================================================================== the data
@@ -64,6 +65,11 @@ class Dataset:
         if any(tr.has_load for tr in self.traces):
             cols.append("f_n")
         return cols
+
+    @property
+    def has_load(self) -> bool:
+        """Some recording carries a load."""
+        return any(tr.has_load for tr in self.traces)
 
     @property
     def fit_masks(self) -> list[NDArray[np.bool_]]:
@@ -89,12 +95,13 @@ def make_dataset(traces: list[Trace], internal_step_s: float, hold: Hold) -> Dat
 # ===================================================================================== solving
 @dataclass
 class Solution:
-    """θ of one evaluation, its fitting-row error (sum of squares, µm²) and the layout it belongs to."""
+    """θ of one evaluation, its fitting-row residual (µm) and error (sum of squares, µm²), the layout."""
 
     theta: FloatArray
     sse: float
     n_rows: int
     layout: Layout
+    residual: FloatArray
 
 
 def _eps(data: Dataset) -> float:
@@ -113,8 +120,10 @@ def solve(
     shape: bool = False,
 ) -> Solution:
     """The least-squares θ of ``config`` (hysteresis reference ``model``) on the fitting rows (the search
-    rows with ``search``); ``shape``: with the Bouc–Wen shape columns (a first-order re-fit of β, γ)."""
-    td = TwinDesign(config, model, linear_effects, shape)
+    rows with ``search``); ``shape``: with the Bouc–Wen shape columns (a first-order re-fit of β, γ). With a
+    recorded load and no load branch in the hysteresis, the stack's compliance 1/k_s is solved too."""
+    load_path = data.has_load and (model is None or model.h2 is None)
+    td = TwinDesign(config, model, linear_effects, shape, load_path)
     lay = td.layout
     blocks, targets = [], []
     rows_all = data.search_rows if search else data.fit_rows
@@ -149,7 +158,7 @@ def solve(
             penalty = math.sqrt(1e-9 * energy) * np.asarray(rows_p)
     theta = bounded_lsq(A, b, lo, hi, penalty)
     r = A @ theta - b
-    return Solution(theta, float(r @ r), int(b.size), lay)
+    return Solution(theta, float(r @ r), int(b.size), lay, r)
 
 
 def fitted_twin(base: Twin, config: PlantConfig, sol: Solution) -> Twin:
@@ -161,59 +170,105 @@ def fitted_twin(base: Twin, config: PlantConfig, sol: Solution) -> Twin:
 
 
 # ===================================================================================== searching
+Residual = Callable[[FloatArray, bool], FloatArray | None]
+"""The fitting-row residual vector at a point of the unit box (None where the parameters are invalid)."""
 Objective = Callable[[FloatArray, bool], float]
 
 
-def _cached(fun: Objective) -> Objective:
+def _sse_of(fun: Residual) -> Objective:
     memo: dict[tuple[bool, tuple[float, ...]], float] = {}
 
     def f(v: FloatArray, search: bool) -> float:
-        key = (search, tuple(round(float(x), 7) for x in v))
+        key = (search, tuple(round(float(x), 9) for x in v))
         if key not in memo:
-            memo[key] = fun(np.clip(np.asarray(v, dtype=float), 0.0, 1.0), search)
+            r = fun(np.clip(np.asarray(v, dtype=float), 0.0, 1.0), search)
+            memo[key] = float(r @ r) if r is not None else math.inf
         return memo[key]
 
     return f
 
 
-def search_unit(
-    fun: Objective, k: int, start: FloatArray | None = None, local_only: bool = False
-) -> FloatArray:
-    """The minimiser of ``fun`` over [0, 1]^k: a grid (9, 5×5, 3×3×3 points; skipped with ``local_only``
-    from ``start``), a bounded local search on the search rows, a short polish on all fitting rows."""
+def grid_points(p: FitParam) -> int:
+    """Grid points along a parameter's unit axis: 5 on a linear scale, about two per decade on a log scale
+    (at least 5, at most 9): minima along wide log axes are narrow."""
+    if not p.log:
+        return 5
+    decades = math.log10(p.hi / p.lo)
+    return int(min(9, max(5, round(2.0 * decades) + 1)))
+
+
+def search_unit(fun: Residual, params: Sequence[FitParam], starts: int = 3) -> FloatArray:
+    """The minimiser of the residual ``fun`` over the unit box of ``params``: a grid on the search rows,
+    local searches (Brent in one dimension, bounded Nelder–Mead in more) from the best ``starts`` grid
+    points that lie in different basins (more than one grid step apart), then a bounded Gauss–Newton polish
+    (trust-region reflective, finite-difference Jacobian) of the best on all fitting rows: the variable
+    projection's residual is smooth near its minimum, which is steep (a fraction of a percent off in a
+    bandwidth already leaves several times the noise)."""
+    k = len(params)
     if k == 0:
         return np.zeros(0)
-    f = _cached(fun)
-    if local_only and start is not None:
-        best = np.asarray(start, dtype=float)
-        step = 0.1
-    else:
-        n = {1: 9, 2: 5, 3: 3}.get(k, 3)
-        axes = [np.linspace(0.0, 1.0, n)] * k
-        grid = np.array(np.meshgrid(*axes, indexing="ij")).reshape(k, -1).T
-        if start is not None:
-            grid = np.vstack([grid, np.asarray(start, dtype=float)[None, :]])
-        vals = [f(g, True) for g in grid]
-        best = grid[int(np.argmin(vals))]
-        step = 0.5 / (n - 1)
-    best = _local(f, best, step, True, k)
-    return _local(f, best, 0.25 * step, False, k)
+    f = _sse_of(fun)
+    sizes = [grid_points(p) for p in params] if k < 3 else [3] * k
+    axes = [np.linspace(0.0, 1.0, n) for n in sizes]
+    grid = np.array(np.meshgrid(*axes, indexing="ij")).reshape(k, -1).T
+    vals = np.array([f(g, True) for g in grid])
+    steps = np.array([1.0 / (n - 1) for n in sizes])
+    chosen: list[FloatArray] = []
+    for i in np.argsort(vals):
+        if not math.isfinite(vals[i]):
+            break
+        if all(np.max(np.abs(grid[i] - c) / steps) > 1.5 for c in chosen):
+            chosen.append(grid[i])
+        if len(chosen) >= starts:
+            break
+    if not chosen:
+        return grid[0]
+    local = [_local(f, c, 0.5 * steps, True, k) for c in chosen]
+    best = min(local, key=lambda x: f(x, True))
+    return _polish(fun, f, best)
 
 
-def _local(f: Objective, x0: FloatArray, step: float, search: bool, k: int) -> FloatArray:
+def _polish(fun: Residual, f: Objective, x0: FloatArray) -> FloatArray:
+    """Bounded Gauss–Newton on the full fitting rows from ``x0``; ``x0`` again when it does not help."""
+    r0 = fun(x0, False)
+    if r0 is None:
+        return x0
+
+    def resid(v: FloatArray) -> FloatArray:
+        r = fun(np.clip(v, 0.0, 1.0), False)
+        return r if r is not None else 1e3 * np.abs(r0) + 1.0
+
+    res = least_squares(
+        resid,
+        np.clip(x0, 1e-9, 1.0 - 1e-9),
+        bounds=(0.0, 1.0),
+        method="trf",
+        diff_step=1e-4,
+        x_scale=0.05,
+        max_nfev=8,
+        xtol=1e-7,
+        ftol=1e-10,
+    )
+    x = np.clip(np.asarray(res.x, dtype=float), 0.0, 1.0)
+    return x if f(x, False) <= f(x0, False) else x0
+
+
+def _local(f: Objective, x0: FloatArray, step: FloatArray, search: bool, k: int) -> FloatArray:
     f0 = f(x0, search)
     scale = f0 if f0 > 0 and math.isfinite(f0) else 1.0
     if k == 1:
-        lo, hi = max(0.0, float(x0[0]) - step), min(1.0, float(x0[0]) + step)
+        lo, hi = max(0.0, float(x0[0] - step[0])), min(1.0, float(x0[0] + step[0]))
         res = minimize_scalar(
             lambda v: f(np.array([v]), search) / scale,
             bounds=(lo, hi),
             method="bounded",
-            options={"xatol": 1e-3 if search else 3e-4, "maxiter": 14 if search else 8},
+            options={"xatol": 1e-3 if search else 3e-4, "maxiter": 10 if search else 6},
         )
         x = np.array([float(res.x)])
         return x if f(x, search) <= f0 else x0
-    simplex = [x0] + [np.clip(x0 + step * np.eye(k)[i] * (1 if x0[i] < 0.5 else -1), 0, 1) for i in range(k)]
+    simplex = [x0] + [
+        np.clip(x0 + step[i] * np.eye(k)[i] * (1 if x0[i] < 0.5 else -1), 0, 1) for i in range(k)
+    ]
     res = minimize(
         lambda v: f(v, search) / scale,
         x0,
@@ -221,7 +276,7 @@ def _local(f: Objective, x0: FloatArray, step: float, search: bool, k: int) -> F
         bounds=[(0.0, 1.0)] * k,
         options={
             "initial_simplex": np.array(simplex),
-            "maxfev": (18 if search else 10) * k,
+            "maxfev": (12 if search else 8) * k,
             "xatol": 1e-3,
             "fatol": 1e-7,
         },
@@ -271,8 +326,11 @@ def converge_shape(
         lam = 1.0
         improved = False
         for _half in range(5):
-            trial_bw = bw.model_copy(
-                update={"beta_per_v": bw.beta_per_v + lam * db, "gamma_per_v": bw.gamma_per_v + lam * dg}
+            beta = min(max(bw.beta_per_v + lam * db, 0.2 * bw.beta_per_v), 5.0 * bw.beta_per_v, 10.0)
+            # strictly inside |γ| ≤ β: the exact solution divides by β ± γ
+            gamma = min(max(bw.gamma_per_v + lam * dg, -SHAPE_EDGE * beta), SHAPE_EDGE * beta)
+            trial_bw = BoucWenParams.model_validate(
+                {**bw.model_dump(), "beta_per_v": beta, "gamma_per_v": gamma}
             )
             trial = cur.model_copy(update={"hysteresis": trial_bw})
             ts = solve(data, trial, None, linear_effects)
@@ -282,7 +340,7 @@ def converge_shape(
             lam *= 0.5
         if not improved:
             break
-        rel = max(abs(lam * db) / bw.beta_per_v, abs(lam * dg) / bw.beta_per_v)
+        rel = max(abs(beta - bw.beta_per_v), abs(gamma - bw.gamma_per_v)) / bw.beta_per_v
         cur, sol = trial, ts
         if rel < 1e-5:
             break
@@ -301,7 +359,7 @@ class CandidateFit:
     n_params: int
     sse: float
     basis: str = "calibrated"
-    notes: list[str] = field(default_factory=list)
+    derived: dict[str, float] = field(default_factory=dict)
 
 
 def _with_unit(base: PlantConfig, e: Effect, nonlinear: list[FitParam], v: FloatArray) -> PlantConfig:
@@ -321,22 +379,26 @@ def fit_effect(name: str, base: Twin, data: Dataset) -> CandidateFit:
 
     bouc_wen = _is_bouc_wen(base.config)
 
-    def objective(v: FloatArray, search: bool) -> float:
+    def objective(v: FloatArray, search: bool) -> FloatArray | None:
         try:
             cfg = _with_unit(base.config, e, nonlinear, v)
         except (ValidationError, ValueError):
-            return math.inf
-        return solve(data, cfg, base.model, linear, search=search, shape=bouc_wen).sse
+            return None
+        return solve(data, cfg, base.model, linear, search=search, shape=bouc_wen).residual
 
-    best = search_unit(objective, len(nonlinear))
+    best = search_unit(objective, nonlinear)
     cfg = _with_unit(base.config, e, nonlinear, best)
     if bouc_wen:
         cfg, sol = converge_shape(data, cfg, linear)
     else:
         sol = solve(data, cfg, base.model, linear)
     tw = fitted_twin(base, cfg, sol)
-    params = {f.name: float(getattr(getattr(tw.config, name), f.name)) for f in e.fit}
-    return CandidateFit(name, tw, params, len(e.fit), sol.sse)
+    section = getattr(tw.config, name)
+    params = {f.name: float(getattr(section, f.name)) for f in e.fit}
+    derived = {}
+    if name == "amplifier_slew":  # only I_max / C is identifiable: say it
+        derived["slew_v_per_s"] = float(section.slew_v_per_s)
+    return CandidateFit(name, tw, params, len(e.fit), sol.sse, derived=derived)
 
 
 def fit_gain_offset(as_configured: Twin, data: Dataset, predictions: list[FloatArray]) -> CandidateFit:
@@ -351,7 +413,8 @@ def fit_gain_offset(as_configured: Twin, data: Dataset, predictions: list[FloatA
     theta = bounded_lsq(A, b, np.array([1.0 + fg.lo, fo.lo]), np.array([1.0 + fg.hi, fo.hi]))
     g, o = float(theta[0] - 1.0), float(theta[1])
     cfg = with_effect(as_configured.config, "sensor_gain_offset", {"gain_error": g, "offset_um": o})
-    tw = as_configured.with_config(cfg, 0.0, as_configured.model)
+    # (1 + g)·(x + zero) + o: the sensor takes g and o, the twin's own zero scales with the gain
+    tw = as_configured.with_config(cfg, (1.0 + g) * as_configured.zero_um, as_configured.model)
     r = A @ theta - b
     return CandidateFit(
         "sensor_gain_offset", tw, {"gain_error": g, "offset_um": o}, 2, float(r @ r), basis="as_configured"

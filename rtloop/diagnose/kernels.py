@@ -50,6 +50,7 @@ K_NCORE = 17  # number of hysteresis-family columns
 K_NSIG = 18  # signals: core columns, effect columns, the fixed signal last
 K_H = 19  # internal step h (s)
 K_SHAPE, K_DBETA, K_DGAMMA = 20, 21, 22  # Bouc–Wen shape columns ∂h₁/∂β, ∂h₁/∂γ (forward differences)
+K_COL_LOADPATH = 23  # signal index of the replayed load's own path (the stack compliance), −1: in the fixed
 K_LEN = 24
 
 # ------------------------------------------------------------------------------ post-chain header
@@ -75,6 +76,19 @@ def post_layout(n: int, nnz: int) -> IntArray:
         o += n
     out[11] = o
     return out
+
+
+def needed_intervals(counts: IntArray, rows: IntArray) -> NDArray[np.bool_]:
+    """For each fine interval: whether its last internal step gives the reading of some row (the row's
+    fine index r is read after the last interval before r that runs a step)."""
+    n = counts.shape[0]
+    ran = np.where(counts > 0, np.arange(n), -1)
+    last = np.maximum.accumulate(ran)
+    need = np.zeros(n, dtype=np.bool_)
+    r = rows[(rows >= 1) & (rows <= n)] - 1
+    j = last[r]
+    need[j[j >= 0]] = True
+    return need
 
 
 @numba.njit(cache=True)
@@ -147,9 +161,12 @@ def design_run(
     ms0: FloatArray,
     post: FloatArray,
     rows: IntArray,
+    need: NDArray[np.bool_],
     out: FloatArray,
 ) -> None:
     """The signals' readings at the fine indices ``rows`` (increasing) into ``out[len(rows), nsig]``.
+    ``need[j]``: the last internal step of fine interval j gives a reading that a row takes (see
+    :func:`needed_intervals`); readings are formed only there, unless a delay ring needs every step.
 
     ``counts``: internal steps of each fine interval; ``u`` (V), ``q`` (N): the drive and the replayed load
     held over each fine interval; ``amp_p``: the amplifier block's packed parameters; ``core``: header
@@ -161,6 +178,8 @@ def design_run(
     col_rate = int(core[K_COL_RATE])
     col_load = int(core[K_COL_LOAD])
     col_drift = int(core[K_COL_DRIFT])
+    col_q = int(core[K_COL_LOADPATH])
+    q_sig = col_q if col_q >= 0 else fixed  # the signal the replayed load q drives
     family = int(core[K_FAMILY])
     inv_h = core[K_INV_H]
     h_s = core[K_H]
@@ -197,6 +216,7 @@ def design_run(
     dz, dq, d1, dd = post[L_DZ], post[L_DQ], post[L_D1], post[L_DD]
     ez, eq, e1 = post[L_EZ], post[L_EQ], post[L_E1]
     ring_len = delay + 2
+    has_delay = delay > 0 or frac != 0.0
 
     st = np.zeros((n, nsig))  # post-chain state of every signal (signals innermost: contiguous loops)
     tmp = np.zeros((n, nsig))
@@ -245,8 +265,10 @@ def design_run(
     if col_drift >= 0:
         b[col_drift] = 0.0
     b[fixed] = z_fix * mult
+    if col_q >= 0:
+        b[col_q] = 0.0
     for k in range(nsig):
-        qk = q0 if k == fixed else 0.0
+        qk = q0 if k == q_sig else 0.0
         ok = 1.0 if k == fixed else 0.0
         for i in range(n):
             st[i, k] = rz[i] * b[k] + rq[i] * qk + r1[i] * ok
@@ -311,28 +333,29 @@ def design_run(
             b[fixed] = zf
             if col_drift >= 0:
                 b[col_drift] = 0.0
+            if col_q >= 0:
+                b[col_q] = 0.0
             f_prev = qj
-            # post chain for every signal
-            idx += 1
-            if idx >= ring_len:
-                idx = 0
-            jd = idx - delay
-            if jd < 0:
-                jd += ring_len
-            jd2 = jd - 1 if jd > 0 else ring_len - 1
-            # the reading after the step from the state before it (the form probing gives), then the step
-            for k in range(nsig):
-                yv[k] = dz * b[k]
-            yv[fixed] += dq * qj + d1
-            if col_drift >= 0:
-                yv[col_drift] += dd
+            # post chain for every signal: the reading after the step from the state before it (the form
+            # probing gives), where a row or the delay ring needs it; then the step
+            need_y = has_delay or (_sub == counts[j] - 1 and need[j])
+            if need_y:
+                for k in range(nsig):
+                    yv[k] = dz * b[k]
+                yv[fixed] += d1
+                yv[q_sig] += dq * qj
+                if col_drift >= 0:
+                    yv[col_drift] += dd
+                for i in range(n):
+                    ci = cc[i]
+                    for k in range(nsig):
+                        yv[k] += ci * st[i, k]
             for i in range(n):
-                ci = cc[i]
                 bzi = bz[i]
                 for k in range(nsig):
-                    yv[k] += ci * st[i, k]
                     tmp[i, k] = bzi * b[k]
-                tmp[i, fixed] += bq[i] * qj + b1[i]
+                tmp[i, fixed] += b1[i]
+                tmp[i, q_sig] += bq[i] * qj
                 if col_drift >= 0:
                     tmp[i, col_drift] += bd[i]
             for e in range(nnz):
@@ -342,14 +365,23 @@ def design_run(
                 for k in range(nsig):
                     tmp[r, k] += a * st[c, k]
             st, tmp = tmp, st
-            for k in range(nsig):
-                ring[k, idx] = yv[k]
-                if delay == 0 and frac == 0.0:
+            if has_delay:
+                idx += 1
+                if idx >= ring_len:
+                    idx = 0
+                jd = idx - delay
+                if jd < 0:
+                    jd += ring_len
+                jd2 = jd - 1 if jd > 0 else ring_len - 1
+                for k in range(nsig):
+                    ring[k, idx] = yv[k]
+                    if frac == 0.0:
+                        reading[k] = ring[k, jd]
+                    else:
+                        reading[k] = (1.0 - frac) * ring[k, jd] + frac * ring[k, jd2]
+            elif need_y:
+                for k in range(nsig):
                     reading[k] = yv[k]
-                elif frac == 0.0:
-                    reading[k] = ring[k, jd]
-                else:
-                    reading[k] = (1.0 - frac) * ring[k, jd] + frac * ring[k, jd2]
         while r_at < nrows and rows[r_at] == j + 1:
             for k in range(nsig):
                 out[r_at, k] = reading[k]

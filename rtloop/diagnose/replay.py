@@ -25,21 +25,19 @@ kernel (:mod:`rtloop.diagnose.design`) alike, so both see the same drive.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Literal
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.interpolate import CubicSpline
 
+from rtloop.diagnose import HOLDS, Hold
 from rtloop.telemetry.tables import Trace
 from sim_backends.discrete import substep_counts
 from sim_backends.synthetic import oversampling
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
-Hold = Literal["spline", "zoh"]
-HOLDS: tuple[Hold, ...] = ("spline", "zoh")
 
 JUMP_RATIO = 8.0
 JUMP_FRACTION = 0.02
@@ -56,11 +54,28 @@ class Replay:
     counts: IntArray
     pick: IntArray
     m: int
+    _needed: dict[tuple[int, int, int], NDArray[np.bool_]] = field(default_factory=dict, repr=False)
 
     @property
     def n_fine(self) -> int:
         """Fine points."""
         return int(self.t_s.shape[0])
+
+    def needed(self, samples: IntArray) -> NDArray[np.bool_]:
+        """The fine intervals whose last internal step gives the reading of one of ``samples`` (cached per
+        set of samples: fits ask for the same rows again and again)."""
+        key = (
+            int(samples.size),
+            int(samples[0]) if samples.size else -1,
+            int(samples[-1]) if samples.size else -1,
+        )
+        hit = self._needed.get(key)
+        if hit is None:
+            from rtloop.diagnose.kernels import needed_intervals
+
+            hit = needed_intervals(self.counts, self.pick[samples])
+            self._needed[key] = hit
+        return hit
 
 
 def jumps(x: FloatArray) -> NDArray[np.bool_]:
@@ -139,3 +154,6 @@ def replay(trace: Trace, internal_step_s: float, hold: Hold = "spline") -> Repla
         pick,
         m,
     )
+
+
+__all__ = ["HOLDS", "Hold", "Replay", "jumps", "replay"]

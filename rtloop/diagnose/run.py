@@ -21,8 +21,9 @@
      more than ``MIN_EXCESS`` (its RMSE by about 10 %). Without a significant structural gap, or without
      a significant candidate, the answer is that the twin has no significant structural gap — not the least
      bad effect;
-   - a second (third) effect is added while one still closes a significant part of the gap that remains,
-     judged the same way against the twin with the effects chosen so far.
+   - a second (third) effect is tried while the gap that remains is still significant and at least
+     ``MIN_REMAINING_PCT`` % of the structural gap, and added when it closes a significant part of what
+     remains, judged the same way against the twin with the effects chosen so far.
 
    An effect the data cannot reveal is reported as not identifiable: one needing a column the data lacks
    (``load_coupling`` without ``f_n``), and one a calibrated twin absorbs exactly
@@ -40,7 +41,8 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -75,11 +77,13 @@ P_MAX = 1e-3
 PENALTY_PCT = 2.0
 PARAMETRIC_CLOSED_PCT = 80.0
 MAX_EFFECTS = 3
+MIN_REMAINING_PCT = 5.0
 MIN_SAMPLES = 400
 
 DEFINITIONS = {
     "gap_closed_pct": "(MSE_before - MSE_candidate) / (MSE_before - noise_floor^2) * 100: the share of the "
-    "gap above the noise floor, in mean squared error on the held-out part",
+    "gap above the noise floor, in mean squared error on the held-out part (the gap taken as at least "
+    f"{100 * MIN_EXCESS:g} % of noise_floor^2)",
     "penalty": f"candidates are ranked by gap_closed_pct - {PENALTY_PCT:g} points per fitted effect "
     "parameter",
     "significant": f"closes >= {MIN_CLOSED_PCT:g} % of the gap and lowers the held-out MSE "
@@ -87,19 +91,23 @@ DEFINITIONS = {
     "structural_gap": f"significant when the calibrated twin's held-out MSE exceeds noise_floor^2 by more "
     f"than {100 * MIN_EXCESS:g} %",
     "shrink_pct": "gap_closed_pct of the chosen effects together, against the twin before them",
+    "chaining": f"a further effect is tried while the remaining gap is significant and at least "
+    f"{MIN_REMAINING_PCT:g} % of the structural gap",
 }
 
 
 @dataclass
 class Options:
     """Settings of a diagnosis: the twin (``--twin``), how recorded inputs are replayed, which effects to
-    try (default: the whole vocabulary), at most how many to chain, a progress bar."""
+    try (default: the whole vocabulary), at most how many to chain, a progress bar, and how many processes
+    fit the candidates of a round side by side."""
 
     twin: str | Twin = "pi"
     hold: Hold = "spline"
     effects: Sequence[str] | None = None
     max_effects: int = MAX_EFFECTS
     progress: bool = True
+    workers: int = 1
 
 
 @dataclass
@@ -130,6 +138,7 @@ class Candidate:
             "gap_closed_pct": self.gap_closed_pct,
             "params": self.fit.params,
             "units": {k: unit_of(self.fit.effect, k) for k in self.fit.params},
+            "derived": self.fit.derived,
             "n_params": self.fit.n_params,
             "penalised_pct": self.penalised_pct,
             "p_value": self.p_value,
@@ -154,10 +163,9 @@ def unit_of(effect_name: str, field_name: str) -> str:
 
 
 def gap_closed(before: float, after: float, floor_mse: float) -> float:
-    """(before − after) / (before − floor²) · 100, MSEs in µm²."""
-    den = before - floor_mse
-    if not den > 1e-300:
-        den = max(before, 1e-300)
+    """(before − after) / (before − floor²) · 100, MSEs in µm²; the gap is taken as at least
+    ``MIN_EXCESS``·floor² (the significance margin), so a twin already at its floor gives finite shares."""
+    den = max(before - floor_mse, MIN_EXCESS * floor_mse, 1e-300)
     return 100.0 * (before - after) / den
 
 
@@ -182,14 +190,58 @@ def check_traces(traces: list[Trace]) -> None:
             raise BadInputError(tr.source, f"line {i + 2}", "expected evenly spaced samples (a gap in t_s)")
 
 
+_WORKER_DATA: Dataset | None = None
+
+
+def _init_worker(data: Dataset) -> None:
+    global _WORKER_DATA
+    _WORKER_DATA = data
+
+
+def _fit_and_score(name: str, base: Twin) -> tuple[CandidateFit, Scored]:
+    assert _WORKER_DATA is not None
+    cf = fit_effect(name, base, _WORKER_DATA)
+    return cf, score(cf.twin, _WORKER_DATA)
+
+
+def _round(
+    names: list[str], base: Twin, data: Dataset, pool: ProcessPoolExecutor | None, bar: Any
+) -> list[tuple[CandidateFit, Scored]]:
+    """Every candidate of a round fitted on ``base`` and scored, in ``pool`` when there is one."""
+    if pool is None:
+        out = []
+        for n in names:
+            cf = fit_effect(n, base, data)
+            out.append((cf, score(cf.twin, data)))
+            bar.update(1)
+        return out
+    futures = [pool.submit(_fit_and_score, n, base) for n in names]
+    for _ in as_completed(futures):
+        bar.update(1)
+    return [f.result() for f in futures]
+
+
 def _progress(total: int, on: bool) -> Any:
     from tqdm import tqdm
 
     return tqdm(total=total, desc="diagnose", unit="fit", disable=None if on else True, leave=False)
 
 
-def diagnose(traces: list[Trace], options: Options | None = None) -> dict[str, Any]:
-    """The whole diagnosis as one JSON-ready object (see the module docstring), with ``text`` for people."""
+@dataclass
+class Diagnosis:
+    """A diagnosis: ``result`` (the JSON object, ``text`` for people included) and what the report plots —
+    the data and the held-out scores of the twin as configured, calibrated and with the chosen effects."""
+
+    result: dict[str, Any]
+    data: Dataset
+    as_configured: Scored
+    calibrated: Scored
+    final: Scored
+    floor_um: float
+
+
+def diagnose(traces: list[Trace], options: Options | None = None) -> Diagnosis:
+    """The whole diagnosis (see the module docstring)."""
     opts = options or Options()
     start = time.perf_counter()
     check_traces(traces)
@@ -236,22 +288,27 @@ def diagnose(traces: list[Trace], options: Options | None = None) -> dict[str, A
     chosen: list[Candidate] = []
     base, base_score = cal, s1
     pool = list(structural)
+    workers = (
+        ProcessPoolExecutor(max_workers=opts.workers, initializer=_init_worker, initargs=(data,))
+        if opts.workers > 1 and len(pool) > 1
+        else None
+    )
     for rnd in range(1, max(1, opts.max_effects) + 1):
         if not pool:
             break
-        if rnd > 1 and not base_score.heldout_mse > (1.0 + MIN_EXCESS) * f2:
+        if rnd > 1 and not (
+            base_score.heldout_mse > (1.0 + MIN_EXCESS) * f2
+            and base_score.heldout_mse - f2 >= MIN_REMAINING_PCT / 100.0 * (s1.heldout_mse - f2)
+        ):
             break
-        round_c = []
-        for n in pool:
-            cf = fit_effect(n, base, data)
-            sc = score(cf.twin, data)
-            c = Candidate(
-                cf, sc, gap_closed(base_score.heldout_mse, sc.heldout_mse, f2), paired_p(base_score, sc), rnd
-            )
-            round_c.append(c)
-            bar.update(1)
         if rnd > 1:
             bar.total = (bar.total or 0) + len(pool)
+        round_c = [
+            Candidate(
+                cf, sc, gap_closed(base_score.heldout_mse, sc.heldout_mse, f2), paired_p(base_score, sc), rnd
+            )
+            for cf, sc in _round(pool, base, data, workers, bar)
+        ]
         candidates += round_c
         good = [c for c in round_c if c.significant] if (structural_gap or rnd > 1) else []
         if not good:
@@ -260,6 +317,8 @@ def diagnose(traces: list[Trace], options: Options | None = None) -> dict[str, A
         chosen.append(best)
         base, base_score = best.fit.twin, best.scored
         pool = [n for n in pool if n != best.fit.effect]
+    if workers is not None:
+        workers.shutdown()
 
     param_c: list[Candidate] = []
     for _ in parametric:  # sensor_gain_offset, the one effect calibration absorbs
@@ -308,7 +367,7 @@ def diagnose(traces: list[Trace], options: Options | None = None) -> dict[str, A
     )
     result["seconds"] = time.perf_counter() - start
     result["text"] = format_text(result)
-    return result
+    return Diagnosis(result, data, s0, s1, after, floor.floor_um)
 
 
 def _params_of(chosen: list[Candidate]) -> dict[str, dict[str, float]]:
@@ -423,4 +482,4 @@ def format_text(r: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["DEFINITIONS", "Options", "diagnose", "field", "format_text"]
+__all__ = ["DEFINITIONS", "Diagnosis", "Options", "diagnose", "format_text"]

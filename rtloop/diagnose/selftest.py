@@ -40,6 +40,7 @@ from sim_backends.effects import EFFECTS, with_effect, without_effects
 
 RECORD_S = 20.0
 FADE_S = 0.05
+EPS_S = 1e-9
 RATE_HZ = 5000.0
 NONE = "none"
 DEFAULT_RIG = Path(__file__).resolve().parents[2] / "configs" / "sim.toml"
@@ -56,7 +57,8 @@ class Piecewise(Waveform):
         self.fades = [float(f) for _, _, f in segments]
 
     def _at(self, i: int, t: FloatArray) -> FloatArray:
-        return self.waves[i].sample(np.maximum(t - self.starts[i], 0.0))
+        # 1 ns late: a step meant for a sample instant lands on it despite the rounding of t − start
+        return self.waves[i].sample(np.maximum(t - self.starts[i], 0.0) + EPS_S)
 
     def sample(self, t: FloatArray) -> FloatArray:
         t = np.asarray(t, dtype=float)
@@ -80,14 +82,19 @@ class Piecewise(Waveform):
         return float(self.sample(np.array([t]))[0])
 
 
-def excitation(rng: np.random.Generator, duration_s: float = RECORD_S) -> Waveform:
-    """The self-test drive (see the module docstring), scaled to ``duration_s``."""
+def excitation(rng: np.random.Generator, duration_s: float = RECORD_S, rate_hz: float = RATE_HZ) -> Waveform:
+    """The self-test drive (see the module docstring), scaled to ``duration_s``; every step and segment
+    starts on a sample instant of ``rate_hz`` (a step between samples cannot be placed by any replay)."""
     k = duration_s / RECORD_S
-    rest, steps_end, sweep_end = 1.0 * k, 6.0 * k, 13.0 * k
-    dwell = 0.25 * k
+
+    def on_grid(t: float) -> float:
+        return round(t * rate_hz) / rate_hz
+
+    rest, steps_end, sweep_end = on_grid(1.0 * k), on_grid(6.0 * k), on_grid(13.0 * k)
+    dwell = on_grid(0.25 * k)
     n_steps = round((steps_end - rest) / dwell)
     levels = rng.uniform(5.0, 95.0, n_steps)
-    times = [i * dwell for i in range(n_steps)]
+    times = [on_grid(i * dwell) for i in range(n_steps)]
     steps = signals.Steps(times, levels.tolist(), 0.0)
     sweep = signals.Chirp(40.0, 5.0, 120.0, sweep_end - steps_end, 50.0)
     multi = signals.MultiSine([1.0] * 5, [3.0, 11.0, 29.0, 67.0, 131.0], 50.0)
@@ -159,7 +166,7 @@ def run_case(args: tuple[str, int, float, Sequence[str] | None]) -> dict[str, An
     case, traces = make_case(truth, seed, duration_s)
     twin = selftest_twin()
     t1 = time.perf_counter()
-    res = diagnose(traces, Options(twin=twin, effects=effects, progress=False))
+    res = diagnose(traces, Options(twin=twin, effects=effects, progress=False)).result
     named = res["verdict"]["effects"]
     return {
         "truth": truth,
@@ -226,3 +233,42 @@ def selftest(
     out["duration_s"] = duration_s
     out["rate_hz"] = RATE_HZ
     return out
+
+
+SHORT = {
+    "rate_dependence": "rate",
+    "load_coupling": "load",
+    "creep": "creep",
+    "amplifier_lowpass": "a_lp",
+    "amplifier_slew": "a_slew",
+    "sensor_delay": "delay",
+    "resonance": "reson",
+    "thermal_drift": "drift",
+    "sensor_gain_offset": "g_off",
+    NONE: "none",
+}
+
+
+def format_selftest(out: dict[str, Any]) -> str:
+    """The self-test for people: the targets' figures and the confusion table (rows: the withheld effect,
+    columns: the first effect named)."""
+    conf = out["confusion"]
+    truths = list(conf)
+    cols = list(next(iter(conf.values())))
+    width = 7
+    lines = [
+        f"self-test: {len(out['cases'])} cases ({out['seeds']} seeds per effect, {out['duration_s']:g} s at "
+        f"{out['rate_hz']:g} Hz each)",
+        f"  top-1 accuracy {100 * out['top1_accuracy']:.1f} %, median held-out shrink "
+        f"{out['median_shrink_pct']:.1f} %, false positives {100 * out['false_positive_rate']:.1f} % of "
+        "effect-free cases",
+        f"  diagnosis time per case: median {out['median_seconds']:.1f} s, max {out['max_seconds']:.1f} s",
+        "confusion (rows: withheld effect; columns: first effect named):",
+        " " * 20 + "".join(f"{SHORT.get(c, c)[:width]:>{width}s}" for c in cols),
+    ]
+    for t in truths:
+        lines.append(f"{t:20s}" + "".join(f"{conf[t][c]:>{width}d}" for c in cols))
+    misses = [c for c in out["cases"] if c["first"] != c["truth"]]
+    for c in misses:
+        lines.append(f"  miss: {c['truth']} seed {c['seed']} → {c['verdict'] or 'none'}")
+    return "\n".join(lines)

@@ -2,13 +2,27 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import cho_factor, cho_solve, cholesky
 from scipy.optimize import lsq_linear
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 FloatArray = NDArray[np.float64]
+
+_CONTROLLER: ThreadpoolController | None = None
+
+
+def _one_blas_thread() -> Any:
+    """A context holding BLAS to one thread. The controller is built once: ``threadpool_limits`` rescans
+    every loaded library on each entry, ~2 ms here with numba and scipy loaded, which a diagnosis running a
+    thousand small solves pays a second for."""
+    global _CONTROLLER
+    if _CONTROLLER is None:
+        _CONTROLLER = ThreadpoolController()
+    return _CONTROLLER.limit(limits=1, user_api="blas")
 
 
 def bounded_lsq(
@@ -31,7 +45,7 @@ def bounded_lsq(
     b = np.asarray(b, dtype=float)
     p = A.shape[1]
     # BLAS on one thread: threaded BLAS on a loaded 2-core machine is 5-50x slower here, not faster
-    with threadpool_limits(limits=1, user_api="blas"):
+    with _one_blas_thread():
         G = A.T @ A  # no scaled copy of A (it may have millions of rows)
         g = A.T @ b
     if penalty is not None:
