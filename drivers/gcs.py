@@ -1,0 +1,390 @@
+"""The GCS controller driver (``kind = "gcs"``): a piezo controller speaking PI's GCS 2.0 ASCII protocol over
+any pyserial URL (``/dev/ttyUSB0``, ``socket://host:port``, ``loop://``, a pseudo-terminal path).
+
+Per tick, one round trip: ``read()`` sends ``POS? <axis>`` and ``VOL? <channel>`` together and waits for
+both answers; ``write(volts)`` sends ``SVA <axis> <volts>`` (open-loop voltage, servo off) and does not
+wait. GCS set commands do not answer, so errors are only known through ``ERR?``. The driver appends
+``ERR?`` to the ``SVA`` every ``err_check_every`` ticks and reads its answer, which the controller sends
+before the next tick's position, with that next read: error checking costs no round trip of its own, only
+a few bytes, and an error caused by a setpoint surfaces one period later as :class:`DeviceFault`.
+Checking every tick (the default) is what a safety-relevant loop wants; a larger value saves the
+controller's parse time on slow serial links.
+
+Replies are lines ending in LF; a multi-line reply has a space before the LF of every line but the last.
+The parser accepts exactly ``<id>=<number>`` for values and an integer for ``ERR?``; anything else is a
+:class:`DeviceReplyError`, and a missing answer a :class:`DriverTimeout`. Because answers arrive in the
+order of the requests, a garbled line still counts as one answer and the stream stays aligned. After a
+timeout, an overlong line or a broken reply the driver no longer knows how many stale answers are still
+on their way, so before its next request it resynchronises: it discards pending input, sends ``*IDN?`` and
+drops every line up to the identification it read at ``open`` (bounded by ``resync_timeout_s``).
+
+The loop rates this sustains are measured by ``benchmarks/bench_drivers.py`` (see its report).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import re
+import socket
+import time
+from typing import Any
+
+import serial
+from pydantic import Field, model_validator
+
+from drivers.base import (
+    STATUS_NO_LOAD,
+    DeviceFault,
+    DeviceReplyError,
+    Driver,
+    DriverContext,
+    DriverSettings,
+    DriverTimeout,
+    HardwareLimits,
+    Measurement,
+    TransportError,
+)
+
+# PI's GCS 2.0 controller error codes (the numbers ERR? reports) used by rtloop and its virtual device.
+E_NO_ERROR = 0
+E_PARAM_SYNTAX = 1
+E_UNKNOWN_COMMAND = 2
+E_COMMAND_TOO_LONG = 3
+E_MOVE_WITHOUT_SERVO = 5
+E_POS_OUT_OF_LIMITS = 7
+E_STOP = 10
+E_INVALID_AXIS = 15
+E_PARAM_OUT_OF_RANGE = 17
+E_OPENLOOP_VALUE_WHEN_SERVO_ON = 79
+
+GCS_ERRORS: dict[int, str] = {
+    E_NO_ERROR: "no error",
+    E_PARAM_SYNTAX: "parameter syntax error",
+    E_UNKNOWN_COMMAND: "unknown command",
+    E_COMMAND_TOO_LONG: "command too long",
+    E_MOVE_WITHOUT_SERVO: "move attempted with servo off",
+    E_POS_OUT_OF_LIMITS: "position out of limits",
+    E_STOP: "controller was stopped by command",
+    E_INVALID_AXIS: "invalid axis identifier",
+    E_PARAM_OUT_OF_RANGE: "parameter out of range",
+    E_OPENLOOP_VALUE_WHEN_SERVO_ON: "open-loop value set while servo is on",
+}
+
+LF = 0x0A
+SPACE = 0x20
+MAX_REPLY_BYTES = 65536
+
+_NUMBER = re.compile(rb"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
+_INTEGER = re.compile(rb"[+-]?\d{1,10}")
+_ID = re.compile(r"[A-Za-z0-9_]{1,16}")
+
+
+def _show(data: bytes, limit: int = 60) -> str:
+    text = repr(bytes(data[:limit]))
+    return text + ("…" if len(data) > limit else "")
+
+
+def parse_value(reply: bytes, ident: bytes) -> float:
+    """The number of a one-line reply ``<ident>=<number>`` (spaces and a CR around it allowed).
+
+    Raises :class:`DeviceReplyError` for anything else: another id, no ``=``, more than one line, a
+    malformed or non-finite number."""
+    eq = reply.find(b"=")
+    if eq < 0:
+        raise DeviceReplyError(f"expected '{ident.decode()}=<number>', got {_show(reply)}")
+    if reply.find(b"\n") >= 0:
+        raise DeviceReplyError(f"expected a one-line reply, got {_show(reply)}")
+    if reply[:eq].strip() != ident:
+        raise DeviceReplyError(f"expected an answer for '{ident.decode()}', got {_show(reply)}")
+    text = reply[eq + 1 :].strip()
+    if _NUMBER.fullmatch(text) is None:
+        raise DeviceReplyError(f"expected a number after '{ident.decode()}=', got {_show(reply)}")
+    value = float(text)
+    if not math.isfinite(value):
+        raise DeviceReplyError(f"number out of range in {_show(reply)}")
+    return value
+
+
+def parse_error_code(reply: bytes) -> int:
+    """The integer of an ``ERR?`` reply; :class:`DeviceReplyError` for anything else."""
+    text = reply.strip()
+    if _INTEGER.fullmatch(text) is None:
+        raise DeviceReplyError(f"expected an error number in reply to ERR?, got {_show(reply)}")
+    return int(text)
+
+
+def reply_lines(reply: bytes) -> list[str]:
+    """The lines of a (multi-line) reply, continuation spaces removed."""
+    return [ln.rstrip(" \r") for ln in reply.decode("ascii", errors="replace").split("\n")]
+
+
+class ReplyReader:
+    """Replies from a pyserial port, split on the GCS line terminator, with a deadline.
+
+    ``read_reply`` returns one whole reply without its final LF (internal ``" \\n"`` separators kept).
+    The buffer is preallocated and reused; a reply longer than ``MAX_REPLY_BYTES`` is discarded with a
+    :class:`DeviceReplyError`.
+    """
+
+    def __init__(self, port: Any, where: str) -> None:
+        self.port = port
+        self.where = where
+        self.buf = bytearray()
+        self._scan = 0  # bytes of buf already known to hold no final LF
+
+    def clear(self) -> None:
+        """Forget buffered input and whatever the port holds now."""
+        self.buf.clear()
+        self._scan = 0
+        try:
+            self.port.reset_input_buffer()
+        except (serial.SerialException, OSError) as exc:
+            raise TransportError(f"{self.where}: {exc}") from None
+
+    def _take(self) -> bytes | None:
+        buf = self.buf
+        pos = self._scan
+        while True:
+            i = buf.find(b"\n", pos)
+            if i < 0:
+                self._scan = max(len(buf) - 1, 0)
+                return None
+            if i > 0 and buf[i - 1] == SPACE:  # continuation: the reply goes on
+                pos = i + 1
+                continue
+            reply = bytes(buf[:i])
+            del buf[: i + 1]
+            self._scan = 0
+            return reply
+
+    def read_reply(self, deadline: float) -> bytes:
+        """The next reply; :class:`DriverTimeout` at ``deadline`` (time.monotonic), TransportError when
+        the port fails."""
+        reply = self._take()
+        if reply is not None:
+            return reply
+        port = self.port
+        while True:
+            try:
+                n = port.in_waiting
+                chunk = port.read(n if n > 0 else 1)
+            except (serial.SerialException, OSError) as exc:
+                raise TransportError(f"{self.where}: {exc}") from None
+            if chunk:
+                self.buf += chunk
+                reply = self._take()
+                if reply is not None:
+                    return reply
+                if len(self.buf) > MAX_REPLY_BYTES:
+                    self.buf.clear()
+                    self._scan = 0
+                    raise DeviceReplyError(f"{self.where}: reply longer than {MAX_REPLY_BYTES} bytes")
+            if time.monotonic() >= deadline:
+                raise DriverTimeout(f"{self.where}: no complete reply within the timeout")
+
+
+class GcsSettings(DriverSettings):
+    """``[driver]`` of a GCS controller rig (``kind = "gcs"``)."""
+
+    url: str = Field(
+        "socket://127.0.0.1:50000", description="pyserial URL: /dev/ttyUSB0, socket://host:port, loop://"
+    )
+    baudrate: int = Field(115200, gt=0, description="serial baud rate (ignored by socket://)")
+    axis: str = Field("1", description="GCS axis id of the stage (POS?, SVA, SVO)")
+    channel: int = Field(1, ge=1, description="piezo output channel (VOL?)")
+    u_min_v: float = Field(-20.0, description="the controller's open-loop voltage range, low end (V)")
+    u_max_v: float = Field(120.0, description="the controller's open-loop voltage range, high end (V)")
+    err_check_every: int = Field(
+        1, ge=0, description="ERR? piggybacked on every n-th setpoint; 0: only at open and close"
+    )
+    resync_timeout_s: float = Field(0.5, gt=0.0, description="time allowed to resynchronise the stream (s)")
+
+    @model_validator(mode="after")
+    def _check(self) -> GcsSettings:
+        if _ID.fullmatch(self.axis) is None:
+            raise ValueError(f"axis must be 1-16 letters, digits or _, got {self.axis!r}")
+        if not self.u_max_v > self.u_min_v:
+            raise ValueError("u_max_v must be greater than u_min_v")
+        return self
+
+
+class GcsDriver(Driver):
+    """Open-loop voltage control of one axis of a GCS 2.0 controller (see the module docstring)."""
+
+    kind = "gcs"
+    Settings = GcsSettings
+
+    def __init__(self, settings: DriverSettings, context: DriverContext) -> None:
+        super().__init__(settings, context)
+        assert isinstance(settings, GcsSettings)
+        self.s: GcsSettings = settings
+        self._limits = HardwareLimits(settings.u_min_v, settings.u_max_v)
+        self.port: Any = None
+        self.reader: ReplyReader | None = None
+        self.idn = b""
+        self.u_measured_v = math.nan  # VOL? of the last read (V)
+        self._axis = settings.axis.encode()
+        self._channel = str(settings.channel).encode()
+        self._query = b"POS? %s\nVOL? %s\n" % (self._axis, self._channel)
+        self._err_pending = 0  # ERR? answers owed before this tick's POS?/VOL?
+        self._ticks = 0
+        self._desync = False
+
+    @property
+    def limits(self) -> HardwareLimits:
+        return self._limits
+
+    # ------------------------------------------------------------------ plumbing
+    def _send(self, data: bytes) -> None:
+        try:
+            self.port.write(data)
+        except (serial.SerialException, OSError) as exc:
+            self._desync = True
+            raise TransportError(f"{self.s.url}: write failed: {exc}") from None
+
+    def _reply(self, timeout_s: float) -> bytes:
+        assert self.reader is not None
+        try:
+            return self.reader.read_reply(time.monotonic() + timeout_s)
+        except (DriverTimeout, DeviceReplyError):
+            self._desync = True
+            raise
+
+    def query(self, command: str, timeout_s: float | None = None) -> bytes:
+        """Send one query and return its reply (for set-up and tools, not for the tick)."""
+        if self.port is None:
+            raise TransportError(f"{self.s.url}: not open")
+        self._send(command.encode("ascii") + b"\n")
+        return self._reply(self.s.timeout_s if timeout_s is None else timeout_s)
+
+    def check_error(self) -> None:
+        """``ERR?``; raises :class:`DeviceFault` when the controller reports an error."""
+        _raise_gcs_error(self.s.url, parse_error_code(self.query("ERR?")))
+
+    def resync(self) -> None:
+        """Discard stale answers: flush, ``*IDN?``, drop every reply up to the identification."""
+        assert self.reader is not None
+        self.reader.clear()
+        self._send(b"*IDN?\n")
+        deadline = time.monotonic() + self.s.resync_timeout_s
+        while True:
+            try:
+                reply = self.reader.read_reply(deadline)
+            except DeviceReplyError:
+                continue
+            if reply == self.idn:
+                break
+        self._err_pending = 0
+        self._desync = False
+
+    # ------------------------------------------------------------------ lifecycle
+    def open(self) -> None:
+        if self.is_open:
+            return
+        s = self.s
+        try:
+            port = serial.serial_for_url(
+                s.url, baudrate=s.baudrate, timeout=s.timeout_s, write_timeout=max(s.timeout_s, 0.5)
+            )
+        except (serial.SerialException, ValueError, OSError) as exc:
+            raise TransportError(f"{s.url}: cannot open: {exc}") from None
+        sock = getattr(port, "_socket", None)  # pyserial's socket:// handler leaves Nagle on
+        if isinstance(sock, socket.socket):
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.port = port
+        self.reader = ReplyReader(port, s.url)
+        try:
+            self.reader.clear()
+            self.idn = self.query("*IDN?")
+            if not self.idn.strip():
+                raise DeviceReplyError(f"{s.url}: empty reply to *IDN?")
+            self.query("ERR?")  # clears an error left from before; its value is history
+            axes = [a.strip() for a in reply_lines(self.query("SAI?"))]
+            if s.axis not in axes:
+                raise DeviceFault(f"{s.url}: axis {s.axis!r} is not among the controller's axes {axes}")
+            self._send(b"SVO %s 0\n" % self._axis)  # open loop: SVA drives the voltage
+            self._send(b"SVA %s %.4f\n" % (self._axis, self._limits.clamp(0.0)))
+            self.check_error()
+            self._desync = False
+            self._err_pending = 0
+            self.is_open = True
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        port, self.port = self.port, None
+        self.reader = None
+        self.is_open = False
+        if port is not None:
+            with contextlib.suppress(serial.SerialException, OSError):
+                port.close()
+
+    # ------------------------------------------------------------------ hot path
+    def read(self) -> Measurement:
+        if self.port is None:
+            raise TransportError(f"{self.s.url}: read before open")
+        if self._desync:
+            self.resync()
+        m = self.measurement
+        m.t_s = self.context.now()
+        self._send(self._query)
+        deadline = time.monotonic() + self.s.timeout_s
+        assert self.reader is not None
+        failure: DeviceReplyError | None = None
+        fault = 0
+        try:
+            while self._err_pending:
+                self._err_pending -= 1
+                try:
+                    fault = fault or parse_error_code(self.reader.read_reply(deadline))
+                except DeviceReplyError as exc:
+                    failure = failure or exc
+            try:
+                m.x_um = parse_value(self.reader.read_reply(deadline), self._axis)
+            except DeviceReplyError as exc:
+                failure = failure or exc
+            try:
+                self.u_measured_v = parse_value(self.reader.read_reply(deadline), self._channel)
+            except DeviceReplyError as exc:
+                failure = failure or exc
+        except DriverTimeout:
+            self._desync = True
+            raise DriverTimeout(
+                f"{self.s.url}: no reply to POS?/VOL? within {self.s.timeout_s:g} s"
+            ) from None
+        if failure is not None:
+            raise DeviceReplyError(f"{self.s.url}: {failure}")
+        _raise_gcs_error(self.s.url, fault)
+        m.f_n = math.nan
+        m.status = STATUS_NO_LOAD
+        return m
+
+    def write(self, volts: float) -> None:
+        if self.port is None:
+            raise TransportError(f"{self.s.url}: write before open")
+        v = self._limits.clamp(volts)
+        self._ticks += 1
+        every = self.s.err_check_every
+        if every and self._ticks % every == 0 and not self._desync:
+            self._send(b"SVA %s %.4f\nERR?\n" % (self._axis, v))
+            self._err_pending += 1
+        else:
+            self._send(b"SVA %s %.4f\n" % (self._axis, v))
+
+    def safe_state(self, safe_v: float = 0.0) -> None:
+        """``SVA`` the safe voltage at once and drop the stream state (a stale answer cannot matter now)."""
+        if self.port is None:
+            return
+        try:
+            self._send(b"SVA %s %.4f\n" % (self._axis, self._limits.clamp(safe_v)))
+            self.port.flush()
+        except (TransportError, serial.SerialException, OSError):
+            pass
+
+
+def _raise_gcs_error(where: str, code: int) -> None:
+    if code != E_NO_ERROR:
+        text = GCS_ERRORS.get(code, "see the controller manual")
+        raise DeviceFault(f"{where}: controller error {code} ({text})")

@@ -1,0 +1,329 @@
+"""The DAQ-card driver (``kind = "pci1716"``): a PCI-1716-class card under Linux comedi, with the piezo
+amplifier on an analog output and the displacement sensor and load cell on analog inputs.
+
+All rtloop voltages are stack volts. The card outputs ``stack_v / amp_gain_v_per_v`` on its AO channel, and
+the amplifier multiplies it back; the sensors are read as x = x_um_per_v·V + x_offset_um and
+F = f_n_per_v·V + f_offset_n. The driver clamps every command to the card's AO range times the gain and to
+the amplifier's own output range (defence in depth behind the safety supervisor), and flags a sample whose
+code sits at either end of its AI range as saturated.
+
+``backend = "comedi"`` makes the libcomedi calls through ctypes (``drivers.comedi``); ``backend =
+"emulated"`` answers the same calls by the card emulator of ``sim_backends.virtual.daq`` in front of the
+rig's ``[plant]``, advanced on the loop's clock. Only those calls differ: subdevice and range lookup,
+scaling, quantization, clamping and error handling are this module's, on both back-ends.
+
+How to run it on a real card: ``docs/hardware-pci1716.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from drivers.base import (
+    STATUS_NO_LOAD,
+    STATUS_OK,
+    STATUS_SATURATED,
+    Driver,
+    DriverContext,
+    DriverSettings,
+    HardwareLimits,
+    Measurement,
+    TransportError,
+)
+from drivers.comedi import (
+    AREFS,
+    COMEDI_SUBD_AI,
+    COMEDI_SUBD_AO,
+    UNIT_VOLT,
+    ComediBackend,
+    ComediRange,
+    from_phys,
+    to_phys,
+)
+
+Span = tuple[float, float]
+
+
+class EmulatorSettings(BaseModel):
+    """``[driver.emulator]``: fault injection in the card emulator (``backend = "emulated"`` only)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    fault_at_s: float | None = Field(
+        None, ge=0.0, description="from this time on the loop's clock (s), the call below fails"
+    )
+    fault_call: Literal["data_read", "data_write"] = Field(
+        "data_read", description="which libcomedi call fails: comedi_data_read or comedi_data_write"
+    )
+    fault_errno: int = Field(5, ge=1, description="errno the failing call reports (5: EIO)")
+
+
+def _ordered(name: str, span: Span) -> None:
+    if not span[1] > span[0]:
+        raise ValueError(f"{name} must be [low, high] with high > low, got {list(span)}")
+
+
+class Pci1716Settings(DriverSettings):
+    """``[driver]`` of a DAQ-card rig (``kind = "pci1716"``)."""
+
+    backend: Literal["comedi", "emulated"] = Field(
+        "comedi", description="comedi: libcomedi on a real card; emulated: the card emulator and [plant]"
+    )
+    device: str = Field("/dev/comedi0", description="comedi device file")
+    ao_subdevice: int | None = Field(None, ge=0, description="AO subdevice; none: the first of its type")
+    ai_subdevice: int | None = Field(None, ge=0, description="AI subdevice; none: the first of its type")
+    ao_channel: int = Field(0, ge=0, description="AO channel wired to the amplifier input")
+    ao_range_v: Span = Field((0.0, 10.0), description="card output range to select (V at the card)")
+    ai_x_channel: int = Field(0, ge=0, description="AI channel of the displacement sensor")
+    ai_x_range_v: Span = Field((-10.0, 10.0), description="AI range for the displacement sensor (V)")
+    ai_f_channel: int | None = Field(1, ge=0, description="AI channel of the load cell; none: no load cell")
+    ai_f_range_v: Span = Field((-10.0, 10.0), description="AI range for the load cell (V)")
+    ai_aref: Literal["ground", "common", "diff", "other"] = Field(
+        "ground", description="analog reference of the AI channels (diff: even channels only)"
+    )
+    amp_gain_v_per_v: float = Field(10.0, gt=0.0, description="amplifier gain: stack V per card V")
+    amp_u_min_v: float = Field(-20.0, description="amplifier output, low end (stack V)")
+    amp_u_max_v: float = Field(120.0, description="amplifier output, high end (stack V)")
+    x_um_per_v: float = Field(3.0, description="displacement sensor scaling (µm per V)")
+    x_offset_um: float = Field(0.0, description="displacement at 0 V sensor output (µm)")
+    f_n_per_v: float = Field(100.0, description="load cell scaling (N per V)")
+    f_offset_n: float = Field(0.0, description="load at 0 V load-cell output (N)")
+    emulator: EmulatorSettings = Field(default_factory=EmulatorSettings)
+
+    @model_validator(mode="after")
+    def _check(self) -> Pci1716Settings:
+        _ordered("ao_range_v", self.ao_range_v)
+        _ordered("ai_x_range_v", self.ai_x_range_v)
+        _ordered("ai_f_range_v", self.ai_f_range_v)
+        if not self.amp_u_max_v > self.amp_u_min_v:
+            raise ValueError("amp_u_max_v must be greater than amp_u_min_v")
+        if self.x_um_per_v == 0.0 or self.f_n_per_v == 0.0:
+            raise ValueError("x_um_per_v and f_n_per_v must not be 0")
+        if self.ai_f_channel is not None and self.ai_f_channel == self.ai_x_channel:
+            raise ValueError("ai_f_channel must differ from ai_x_channel")
+        if self.ai_aref == "diff":
+            for name, ch in (("ai_x_channel", self.ai_x_channel), ("ai_f_channel", self.ai_f_channel)):
+                if ch is not None and ch % 2:
+                    raise ValueError(f"{name} = {ch}: differential inputs are even channels")
+        return self
+
+
+def _limits(ao: ComediRange | Span, s: Pci1716Settings) -> HardwareLimits:
+    """Stack-voltage limits: the card range through the amplifier, within the amplifier's own range;
+    displacement limits: the x channel's AI range through the sensor scaling."""
+    lo, hi = (ao.min, ao.max) if isinstance(ao, ComediRange) else ao
+    u_lo = max(lo * s.amp_gain_v_per_v, s.amp_u_min_v)
+    u_hi = min(hi * s.amp_gain_v_per_v, s.amp_u_max_v)
+    if not u_hi > u_lo:
+        raise TransportError(
+            f"card output [{lo:g}, {hi:g}] V times gain {s.amp_gain_v_per_v:g} does not overlap the "
+            f"amplifier range [{s.amp_u_min_v:g}, {s.amp_u_max_v:g}] V"
+        )
+    xa = s.x_um_per_v * s.ai_x_range_v[0] + s.x_offset_um
+    xb = s.x_um_per_v * s.ai_x_range_v[1] + s.x_offset_um
+    return HardwareLimits(u_lo, u_hi, min(xa, xb), max(xa, xb))
+
+
+class _Channel:
+    """One resolved channel: subdevice, channel, range index, the range itself and maxdata."""
+
+    __slots__ = ("channel", "maxdata", "range", "range_index", "subdevice")
+
+    def __init__(self, subdevice: int, channel: int, range_index: int, rng: ComediRange, maxdata: int):
+        self.subdevice = subdevice
+        self.channel = channel
+        self.range_index = range_index
+        self.range = rng
+        self.maxdata = maxdata
+
+
+class Pci1716Driver(Driver):
+    """PCI-1716-class DAQ card + amplifier + displacement sensor + load cell, through comedi."""
+
+    kind = "pci1716"
+    Settings = Pci1716Settings
+
+    def __init__(self, settings: DriverSettings, context: DriverContext) -> None:
+        super().__init__(settings, context)
+        assert isinstance(settings, Pci1716Settings)
+        self.s: Pci1716Settings = settings
+        self.backend: ComediBackend | None = None
+        self.board = ""
+        self._ao: _Channel | None = None
+        self._ax: _Channel | None = None
+        self._af: _Channel | None = None
+        self._aref = AREFS[settings.ai_aref]
+        self._limits = _limits(settings.ao_range_v, settings)
+        self.u_written_v = math.nan  # the stack voltage the last code stands for (after quantization)
+
+    @property
+    def limits(self) -> HardwareLimits:
+        return self._limits
+
+    # ------------------------------------------------------------------ lifecycle
+    def _make_backend(self) -> ComediBackend:
+        if self.s.backend == "comedi":
+            from drivers.comedi import Libcomedi
+
+            return Libcomedi()
+        from sim_backends.virtual.daq import CardWiring, EmulatedPci1716, EmulatorFaults
+        from sim_backends.virtual.plant_link import make_plant
+
+        s = self.s
+        wiring = CardWiring(
+            ao_channel=s.ao_channel,
+            ai_x_channel=s.ai_x_channel,
+            ai_f_channel=s.ai_f_channel,
+            amp_gain_v_per_v=s.amp_gain_v_per_v,
+            x_um_per_v=s.x_um_per_v,
+            x_offset_um=s.x_offset_um,
+            f_n_per_v=s.f_n_per_v,
+            f_offset_n=s.f_offset_n,
+        )
+        e = s.emulator
+        faults = EmulatorFaults(at_s=e.fault_at_s, call=e.fault_call, errno=e.fault_errno)
+        plant = make_plant(self.context.plant, self.context.base_dir, self.context.seed)
+        return EmulatedPci1716(plant, self.context.now, wiring, faults)
+
+    def _error(self, call: str) -> TransportError:
+        be = self.backend
+        if be is None:
+            return TransportError(f"{self.s.device}: {call}: device is not open")
+        n = be.errno()
+        return TransportError(f"{self.s.device}: {call} failed: {be.strerror(n)} (comedi errno {n})")
+
+    def _subdevice(self, wanted: int | None, subdevice_type: int, what: str) -> int:
+        be = self.backend
+        assert be is not None
+        subd = wanted if wanted is not None else be.find_subdevice_by_type(subdevice_type, 0)
+        if subd < 0:
+            raise TransportError(f"{self.s.device} ({self.board}): the card has no {what} subdevice")
+        return subd
+
+    def _channel(self, subd: int, channel: int, span: Span, key: str) -> _Channel:
+        be = self.backend
+        assert be is not None
+        n = be.get_n_channels(subd)
+        if n < 0:
+            raise self._error(f"comedi_get_n_channels(subdevice {subd})")
+        if channel >= n:
+            raise TransportError(
+                f"{self.s.device} ({self.board}): driver.{key} = {channel}, "
+                f"but subdevice {subd} has channels 0..{n - 1}"
+            )
+        idx = be.find_range(subd, channel, UNIT_VOLT, span[0], span[1])
+        if idx < 0:
+            offered = []
+            for i in range(max(be.get_n_ranges(subd, channel), 0)):
+                r = be.get_range(subd, channel, i)
+                if r is not None and r.unit == UNIT_VOLT:
+                    offered.append(f"[{r.min:g}, {r.max:g}]")
+            raise TransportError(
+                f"{self.s.device} ({self.board}): no range of subdevice {subd} channel {channel} contains "
+                f"[{span[0]:g}, {span[1]:g}] V (driver.{key}); the card offers {', '.join(offered)} V"
+            )
+        rng = be.get_range(subd, channel, idx)
+        if rng is None:
+            raise self._error(f"comedi_get_range(subdevice {subd}, channel {channel}, range {idx})")
+        maxdata = be.get_maxdata(subd, channel)
+        if maxdata == 0:
+            raise self._error(f"comedi_get_maxdata(subdevice {subd}, channel {channel})")
+        return _Channel(subd, channel, idx, rng, maxdata)
+
+    def open(self) -> None:
+        if self.is_open:
+            return
+        be = self._make_backend()
+        if not be.open(self.s.device):
+            n = be.errno()
+            raise TransportError(
+                f"{self.s.device}: cannot open the comedi device: {be.strerror(n)}; is the kernel driver "
+                "loaded and comedi_config run? (docs/hardware-pci1716.md)"
+            )
+        self.backend = be
+        try:
+            self.board = be.get_board_name()
+            s = self.s
+            ao = self._subdevice(s.ao_subdevice, COMEDI_SUBD_AO, "analog output")
+            ai = self._subdevice(s.ai_subdevice, COMEDI_SUBD_AI, "analog input")
+            self._ao = self._channel(ao, s.ao_channel, s.ao_range_v, "ao_channel")
+            self._ax = self._channel(ai, s.ai_x_channel, s.ai_x_range_v, "ai_x_channel")
+            if s.ai_f_channel is not None:
+                self._af = self._channel(ai, s.ai_f_channel, s.ai_f_range_v, "ai_f_channel")
+            self._limits = _limits(self._ao.range, s)
+            self.is_open = True
+            self.write(self._limits.clamp(0.0))  # a known output before the loop starts
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        be, self.backend = self.backend, None
+        self.is_open = False
+        if be is not None:
+            be.close()
+
+    # ------------------------------------------------------------------ hot path
+    def read(self) -> Measurement:
+        be, cx = self.backend, self._ax
+        if be is None or cx is None:
+            raise TransportError(f"{self.s.device}: read before open")
+        m = self.measurement
+        m.t_s = self.context.now()  # the sampling instant: conversions start right after
+        status = STATUS_OK
+        code = be.data_read(cx.subdevice, cx.channel, cx.range_index, self._aref)
+        if code < 0:
+            raise self._error(f"comedi_data_read(subdevice {cx.subdevice}, channel {cx.channel})")
+        if code == 0 or code == cx.maxdata:
+            status |= STATUS_SATURATED
+        m.x_um = self.s.x_um_per_v * to_phys(code, cx.range, cx.maxdata) + self.s.x_offset_um
+        cf = self._af
+        if cf is None:
+            m.f_n = math.nan
+            status |= STATUS_NO_LOAD
+        else:
+            code = be.data_read(cf.subdevice, cf.channel, cf.range_index, self._aref)
+            if code < 0:
+                raise self._error(f"comedi_data_read(subdevice {cf.subdevice}, channel {cf.channel})")
+            if code == 0 or code == cf.maxdata:
+                status |= STATUS_SATURATED
+            m.f_n = self.s.f_n_per_v * to_phys(code, cf.range, cf.maxdata) + self.s.f_offset_n
+        m.status = status
+        return m
+
+    def write(self, volts: float) -> None:
+        be, co = self.backend, self._ao
+        if be is None or co is None:
+            raise TransportError(f"{self.s.device}: write before open")
+        lim = self._limits
+        gain = self.s.amp_gain_v_per_v
+        code = from_phys(lim.clamp(volts) / gain, co.range, co.maxdata)
+        # rounding to the nearest code may step half an LSB past a limit that is not a code boundary
+        out_v = to_phys(code, co.range, co.maxdata) * gain
+        if out_v > lim.u_max_v and code > 0:
+            code -= 1
+        elif out_v < lim.u_min_v and code < co.maxdata:
+            code += 1
+        if be.data_write(co.subdevice, co.channel, co.range_index, 0, code) < 0:
+            raise self._error(f"comedi_data_write(subdevice {co.subdevice}, channel {co.channel})")
+        self.u_written_v = to_phys(code, co.range, co.maxdata) * gain
+
+    # ------------------------------------------------------------------ introspection
+    def describe(self) -> dict[str, object]:
+        """The resolved card set-up (board, subdevices, channels, ranges, maxdata, limits), for people."""
+        out: dict[str, object] = {"device": self.s.device, "backend": self.s.backend, "board": self.board}
+        for name, ch in (("ao", self._ao), ("ai_x", self._ax), ("ai_f", self._af)):
+            if ch is not None:
+                out[name] = {
+                    "subdevice": ch.subdevice,
+                    "channel": ch.channel,
+                    "range_v": [ch.range.min, ch.range.max],
+                    "maxdata": ch.maxdata,
+                }
+        lim = self._limits
+        out["u_range_v"] = [lim.u_min_v, lim.u_max_v]
+        out["x_range_um"] = [lim.x_min_um, lim.x_max_um]
+        return out
