@@ -306,6 +306,93 @@ def open_bus(s: CanSettings) -> can.BusABC:
         raise TransportError(f"CAN {s.interface}:{channel}: cannot open the bus: {exc}") from None
 
 
+class FrameDecoder:
+    """What the host makes of each received frame (FEEDBACK, STATUS, error frames); fills a
+    :class:`Measurement` in place. Kept apart from the bus so it can be fed any frame at all."""
+
+    def __init__(
+        self,
+        layouts: dict[str, FrameLayout],
+        fault_names: dict[int, str],
+        measurement: Measurement,
+        where: str,
+        error_frames_allowed: int = 0,
+    ) -> None:
+        fb, st = layouts[FEEDBACK], layouts[STATUS]
+        self.fb, self.st = fb, st
+        self.fb_id, self.st_id = fb.frame_id, st.frame_id
+        self.fault_names = fault_names
+        self.measurement = measurement
+        self.where = where
+        self.error_frames_allowed = error_frames_allowed
+        self._x = fb.signals["X_UM"]
+        self._f = fb.signals["F_N"]
+        self._load_valid = fb.signals["LOAD_VALID"]
+        self._counter = fb.signals["FB_COUNTER"]
+        self._state = st.signals["STATE"]
+        self._fault = st.signals["FAULT_CODE"]
+        self._u_stack = st.signals["U_STACK_V"]
+        self.error_bucket = 0  # leaky bucket of error frames: +1 each, −1 per good FEEDBACK
+        self.node_state = -1  # STATE of the last STATUS frame
+        self.u_stack_v = math.nan  # U_STACK_V of the last STATUS frame (V)
+
+    def feed(self, msg: can.Message, want_counter: int) -> bool:
+        """True when ``msg`` is the FEEDBACK for the SYNC whose counter is ``want_counter`` (mod 16) and
+        the measurement now holds it; False for any frame that is not (a late answer, STATUS, frames of
+        other nodes). Raises DeviceReplyError, DeviceFault or TransportError."""
+        if msg.is_error_frame:
+            self._error_frame(msg.arbitration_id)
+            return False
+        if msg.is_remote_frame:
+            return False
+        aid = msg.arbitration_id
+        if aid == self.fb_id:
+            data = msg.data
+            if len(data) != self.fb.dlc or data[7] != frame_checksum(aid, data):
+                raise DeviceReplyError(
+                    f"{self.where}: FEEDBACK frame with a bad length or checksum: {bytes(data).hex()}"
+                )
+            le, be = self.fb.ints(data)
+            if self._counter.raw(le, be) != (want_counter & 0xF):
+                return False  # the answer to an older SYNC, late: drop it
+            m = self.measurement
+            m.x_um = self._x.decode(le, be)
+            if self._load_valid.raw(le, be):
+                m.f_n = self._f.decode(le, be)
+                m.status = STATUS_OK
+            else:
+                m.f_n = math.nan
+                m.status = STATUS_NO_LOAD
+            if self.error_bucket:
+                self.error_bucket -= 1
+            return True
+        if aid == self.st_id:
+            self._status(msg.data)
+        return False
+
+    def _error_frame(self, arbitration_id: int) -> None:
+        what = describe_error_frame(arbitration_id)
+        if arbitration_id & CAN_ERR_BUSOFF:
+            raise TransportError(f"{self.where}: bus off ({what})")
+        self.error_bucket += 1
+        if self.error_bucket > self.error_frames_allowed:
+            raise DeviceFault(f"{self.where}: CAN error frame ({what})")
+
+    def _status(self, data: bytearray) -> None:
+        st = self.st
+        if len(data) != st.dlc or data[7] != frame_checksum(self.st_id, data):
+            raise DeviceReplyError(
+                f"{self.where}: STATUS frame with a bad length or checksum: {bytes(data).hex()}"
+            )
+        le, be = st.ints(data)
+        self.node_state = int(self._state.raw(le, be))
+        self.u_stack_v = self._u_stack.decode(le, be)
+        if self.node_state == STATE_FAULT:
+            code = int(self._fault.raw(le, be))
+            name = self.fault_names.get(code, f"fault code {code}")
+            raise DeviceFault(f"{self.where}: the stage reports fault {name}")
+
+
 class CanDriver(Driver):
     """One piezo stage on a CAN bus (see the module docstring)."""
 
@@ -319,19 +406,23 @@ class CanDriver(Driver):
         self._limits = HardwareLimits(settings.u_min_v, settings.u_max_v)
         self.where = f"CAN {settings.interface}:{settings.resolved_channel()}"
         self.bus: can.BusABC | None = None
-        self.layouts: dict[str, FrameLayout] = {}
-        self.fault_names: dict[int, str] = {}
-        self.node_state = -1  # STATE of the last STATUS frame
-        self.u_measured_v = math.nan  # U_STACK_V of the last STATUS frame (V)
+        self.decoder: FrameDecoder | None = None
         self._sync_counter = 0
         self._sp_counter = 0
-        self._error_bucket = 0
-        self._sync_msg: can.Message | None = None
-        self._sp_msg: can.Message | None = None
 
     @property
     def limits(self) -> HardwareLimits:
         return self._limits
+
+    @property
+    def node_state(self) -> int:
+        """STATE of the stage's last STATUS frame (-1: none yet)."""
+        return self.decoder.node_state if self.decoder is not None else -1
+
+    @property
+    def u_measured_v(self) -> float:
+        """U_STACK_V of the stage's last STATUS frame (V)."""
+        return self.decoder.u_stack_v if self.decoder is not None else math.nan
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> None:
@@ -342,37 +433,25 @@ class CanDriver(Driver):
         if not path.is_absolute():
             path = self.context.base_dir / path
         try:
-            self.layouts, self.fault_names = load_layouts(path, s.id_offset)
+            layouts, fault_names = load_layouts(path, s.id_offset)
         except DbcError as exc:
             raise TransportError(str(exc)) from None
-        sync, sp, fb, st = (self.layouts[n] for n in (SYNC, SETPOINT, FEEDBACK, STATUS))
-        self._sync_id, self._sp_id, self._fb_id, self._st_id = (
-            sync.frame_id,
-            sp.frame_id,
-            fb.frame_id,
-            st.frame_id,
+        self.decoder = FrameDecoder(
+            layouts, fault_names, self.measurement, self.where, s.error_frames_allowed
         )
-        self._sig_sync = sync.signals["SYNC_COUNTER"]
-        self._sig_u = sp.signals["U_CMD_V"]
-        self._sig_enable = sp.signals["ENABLE"]
-        self._sig_sp_counter = sp.signals["SP_COUNTER"]
-        self._sig_x = fb.signals["X_UM"]
-        self._sig_f = fb.signals["F_N"]
-        self._sig_load_valid = fb.signals["LOAD_VALID"]
-        self._sig_fb_counter = fb.signals["FB_COUNTER"]
-        self._sig_state = st.signals["STATE"]
-        self._sig_fault = st.signals["FAULT_CODE"]
-        self._sig_u_stack = st.signals["U_STACK_V"]
-        self._fb = fb
-        self._st = st
+        sync, sp = layouts[SYNC], layouts[SETPOINT]
         self._sp = sp
+        self._sp_id = sp.frame_id
+        self._sp_signals = (sp.signals["U_CMD_V"], sp.signals["ENABLE"], sp.signals["SP_COUNTER"])
+        self._sp_values = [0.0, 0.0, 0.0]
+        self._sync_signal = sync.signals["SYNC_COUNTER"]
+        self._sync_values = [0.0]
+        self._sync = sync
         # preallocated frames, refilled in place each tick
         self._sync_msg = can.Message(
             arbitration_id=sync.frame_id, data=bytearray(sync.dlc), is_extended_id=False
         )
         self._sp_msg = can.Message(arbitration_id=sp.frame_id, data=bytearray(sp.dlc), is_extended_id=False)
-        self._sp_signals = (self._sig_u, self._sig_enable, self._sig_sp_counter)
-        self._sp_values = [0.0, 0.0, 0.0]
         self.bus = open_bus(s)
         try:
             self._send_setpoint(self._limits.clamp(0.0), enable=False)  # off; clears a latched fault
@@ -384,7 +463,7 @@ class CanDriver(Driver):
                     "(is the node on the bus? rtloop virtual-device can)"
                 ) from None
             self._send_setpoint(self._limits.clamp(0.0), enable=True)
-            self._error_bucket = 0
+            self.decoder.error_bucket = 0
             self.is_open = True
         except BaseException:
             self.close()
@@ -406,50 +485,25 @@ class CanDriver(Driver):
             raise TransportError(f"{self.where}: send failed: {exc}") from None
 
     def _send_setpoint(self, volts: float, enable: bool) -> None:
-        msg = self._sp_msg
-        assert msg is not None
         self._sp_counter = (self._sp_counter + 1) & 0xF
         values = self._sp_values
         values[0] = volts
         values[1] = 1.0 if enable else 0.0
         values[2] = self._sp_counter
-        data = msg.data
+        data = self._sp_msg.data
         self._sp.pack(data, self._sp_signals, values)
         data[7] = frame_checksum(self._sp_id, data)
-        self._send(msg)
-
-    def _error_frame(self, msg: can.Message) -> None:
-        what = describe_error_frame(msg.arbitration_id)
-        if msg.arbitration_id & CAN_ERR_BUSOFF:
-            raise TransportError(f"{self.where}: bus off ({what})")
-        self._error_bucket += 1
-        if self._error_bucket > self.s.error_frames_allowed:
-            raise DeviceFault(f"{self.where}: CAN error frame ({what})")
-
-    def _status(self, data: bytearray) -> None:
-        st = self._st
-        if len(data) != st.dlc or data[7] != frame_checksum(self._st_id, data):
-            raise DeviceReplyError(
-                f"{self.where}: STATUS frame with a bad length or checksum: {bytes(data).hex()}"
-            )
-        le, be = st.ints(data)
-        self.node_state = int(self._sig_state.raw(le, be))
-        self.u_measured_v = self._sig_u_stack.decode(le, be)
-        if self.node_state == STATE_FAULT:
-            code = int(self._sig_fault.raw(le, be))
-            name = self.fault_names.get(code, f"fault code {code}")
-            raise DeviceFault(f"{self.where}: the stage reports fault {name}")
+        self._send(self._sp_msg)
 
     def _exchange(self, deadline: float) -> None:
-        """SYNC, then wait for its FEEDBACK and fill the measurement."""
-        bus, sync = self.bus, self._sync_msg
-        assert bus is not None and sync is not None
+        """SYNC, then the frames up to its FEEDBACK (which fills the measurement)."""
+        bus, decoder = self.bus, self.decoder
+        assert bus is not None and decoder is not None
         self._sync_counter = (self._sync_counter + 1) & 0xFF
-        sync.data[0] = self._sync_counter
-        self._send(sync)
-        want = self._sync_counter & 0xF
-        fb_id, st_id = self._fb_id, self._st_id
-        m = self.measurement
+        self._sync_values[0] = self._sync_counter
+        self._sync.pack(self._sync_msg.data, (self._sync_signal,), self._sync_values)
+        self._send(self._sync_msg)
+        want = self._sync_counter
         while True:
             left = deadline - time.monotonic()
             if left <= 0.0:
@@ -458,34 +512,8 @@ class CanDriver(Driver):
                 msg = bus.recv(timeout=left)
             except (can.CanError, OSError) as exc:
                 raise TransportError(f"{self.where}: receive failed: {exc}") from None
-            if msg is None:
-                continue
-            if msg.is_error_frame:
-                self._error_frame(msg)
-                continue
-            aid = msg.arbitration_id
-            if aid == fb_id and not msg.is_remote_frame:
-                data = msg.data
-                if len(data) != self._fb.dlc or data[7] != frame_checksum(fb_id, data):
-                    raise DeviceReplyError(
-                        f"{self.where}: FEEDBACK frame with a bad length or checksum: {bytes(data).hex()}"
-                    )
-                le, be = self._fb.ints(data)
-                if self._sig_fb_counter.raw(le, be) != want:
-                    continue  # the answer to an older SYNC, late: drop it
-                m.x_um = self._sig_x.decode(le, be)
-                if self._sig_load_valid.raw(le, be):
-                    m.f_n = self._sig_f.decode(le, be)
-                    m.status = STATUS_OK
-                else:
-                    m.f_n = math.nan
-                    m.status = STATUS_NO_LOAD
-                if self._error_bucket:
-                    self._error_bucket -= 1
+            if msg is not None and decoder.feed(msg, want):
                 return
-            if aid == st_id and not msg.is_remote_frame:
-                self._status(msg.data)
-            # anything else (our own frames looped back, other nodes) is not ours
 
     # ------------------------------------------------------------------ hot path
     def read(self) -> Measurement:

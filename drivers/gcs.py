@@ -299,6 +299,11 @@ class GcsDriver(Driver):
             self.idn = self.query("*IDN?")
             if not self.idn.strip():
                 raise DeviceReplyError(f"{s.url}: empty reply to *IDN?")
+            if self.idn.strip() == b"*IDN?":
+                raise DeviceReplyError(
+                    f"{s.url}: the port echoes what is sent (loop:// or a terminal in echo mode); "
+                    "no controller answers"
+                )
             self.query("ERR?")  # clears an error left from before; its value is history
             axes = [a.strip() for a in reply_lines(self.query("SAI?"))]
             if s.axis not in axes:
@@ -334,6 +339,7 @@ class GcsDriver(Driver):
         assert self.reader is not None
         failure: DeviceReplyError | None = None
         fault = 0
+        x_um = u_v = math.nan
         try:
             while self._err_pending:
                 self._err_pending -= 1
@@ -342,11 +348,11 @@ class GcsDriver(Driver):
                 except DeviceReplyError as exc:
                     failure = failure or exc
             try:
-                m.x_um = parse_value(self.reader.read_reply(deadline), self._axis)
+                x_um = parse_value(self.reader.read_reply(deadline), self._axis)
             except DeviceReplyError as exc:
                 failure = failure or exc
             try:
-                self.u_measured_v = parse_value(self.reader.read_reply(deadline), self._channel)
+                u_v = parse_value(self.reader.read_reply(deadline), self._channel)
             except DeviceReplyError as exc:
                 failure = failure or exc
         except DriverTimeout:
@@ -357,8 +363,10 @@ class GcsDriver(Driver):
         if failure is not None:
             raise DeviceReplyError(f"{self.s.url}: {failure}")
         _raise_gcs_error(self.s.url, fault)
+        m.x_um = x_um
         m.f_n = math.nan
         m.status = STATUS_NO_LOAD
+        self.u_measured_v = u_v
         return m
 
     def write(self, volts: float) -> None:

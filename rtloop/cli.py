@@ -109,8 +109,230 @@ def _add_config(sub: Any) -> None:
     s.set_defaults(handler=_cmd_config_schema)
 
 
+# =========================================================================================== virtual-device
+def _parse_tcp(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` (``[::1]:PORT`` for IPv6, ``:PORT`` for 127.0.0.1; port 0: any free port)."""
+    host, sep, port_text = text.rpartition(":")
+    if not sep:
+        raise BadInputError("--tcp", text, "expected HOST:PORT")
+    host = host.strip("[]") or "127.0.0.1"
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise BadInputError("--tcp", text, "expected HOST:PORT with an integer port") from None
+    if not 0 <= port <= 65535:
+        raise BadInputError("--tcp", text, "expected a port in 0..65535")
+    return host, port
+
+
+class _StopSignals:
+    """SIGINT/SIGTERM set an event instead of raising, so a device closes its endpoints in order."""
+
+    def __init__(self) -> None:
+        import threading
+
+        self.event = threading.Event()
+        self.signal: int | None = None
+        self._old: dict[int, Any] = {}
+
+    def __enter__(self) -> _StopSignals:
+        import signal
+
+        def handler(signum: int, frame: Any) -> None:
+            self.signal = signum
+            self.event.set()
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._old[sig] = signal.signal(sig, handler)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        import signal
+
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+    def wait(self, duration_s: float | None) -> int:
+        """Block until a signal or ``duration_s``; the exit status that ends the command."""
+        self.event.wait(duration_s)
+        return EXIT_INTERRUPTED if self.signal is not None else EXIT_OK
+
+
+def _rig_plant(rig: Any) -> Any:
+    from sim_backends.virtual.plant_link import make_plant
+
+    return make_plant(rig.config.plant, rig.base_dir)
+
+
+def _expect_kind(rig: Any, args: argparse.Namespace, kind: str) -> None:
+    if rig.config.driver.kind != kind:
+        raise BadInputError(
+            args.rig,
+            "driver.kind",
+            f"expected {kind!r} for a {args.device} virtual device, got {rig.config.driver.kind!r}",
+        )
+
+
+def _serve_gcs(args: argparse.Namespace, rig: Any, stop: _StopSignals) -> int:
+    from drivers.gcs import GcsSettings
+    from sim_backends.virtual.gcs import DEFAULT_PORT, GcsController, GcsServer
+
+    s = rig.driver_settings  # a gcs rig names the axis and channel its driver will use
+    ids = (s.axis, str(s.channel)) if isinstance(s, GcsSettings) else ("1", "1")
+    endpoint = _parse_tcp(args.tcp) if args.tcp else ("127.0.0.1", DEFAULT_PORT)
+    server = GcsServer(GcsController(_rig_plant(rig), axis=ids[0], channel=ids[1]))
+    info: dict[str, Any] = {"device": "gcs", "rig": str(args.rig)}
+    if args.pty:
+        path = server.open_pty()
+        info.update(transport="pty", pty=path, url=path)
+        text = f"gcs virtual device on pseudo-terminal {path} (driver.url = {path!r})"
+    else:
+        try:
+            host, port = server.listen_tcp(*endpoint)
+        except OSError as exc:
+            where = f"{endpoint[0]}:{endpoint[1]}"
+            raise BadInputError("--tcp", where, f"cannot listen there ({exc.strerror})") from None
+        url = f"socket://{host}:{port}"
+        info.update(transport="tcp", host=host, port=port, url=url)
+        text = f"gcs virtual device listening on {host}:{port} (driver.url = {url!r})"
+    server.start()
+    emit(args, info, text)
+    try:
+        return stop.wait(args.duration)
+    finally:
+        server.stop()
+
+
+def _serve_can(args: argparse.Namespace, rig: Any, stop: _StopSignals) -> int:
+    from drivers.base import DriverError
+    from drivers.can_controller import CanSettings, DbcError, open_bus
+    from sim_backends.virtual.can_node import CanNode
+
+    _expect_kind(rig, args, "can")
+    if args.tcp or args.pty:
+        raise BadInputError("--tcp/--pty", None, "a CAN node serves the rig's bus (driver.interface)")
+    s = rig.driver_settings
+    assert isinstance(s, CanSettings)
+    try:
+        bus = open_bus(s)
+    except DriverError as exc:
+        raise BadInputError(args.rig, "driver.interface", str(exc)) from None
+    try:
+        try:
+            node = CanNode(bus, rig.resolve(s.dbc), _rig_plant(rig), id_offset=s.id_offset)
+        except DbcError as exc:
+            raise BadInputError(args.rig, "driver.dbc", str(exc)) from None
+        node.start()
+        info = {
+            "device": "can",
+            "rig": str(args.rig),
+            "interface": s.interface,
+            "channel": s.resolved_channel(),
+            "dbc": str(rig.resolve(s.dbc)),
+            "ids": node.ids,
+        }
+        emit(args, info, f"can virtual node on {s.interface}:{s.resolved_channel()} ({rig.resolve(s.dbc)})")
+        try:
+            return stop.wait(args.duration)
+        finally:
+            node.stop()
+    finally:
+        bus.shutdown()
+
+
+def _serve_daq(args: argparse.Namespace, rig: Any, stop: _StopSignals) -> int:
+    import math
+    import time
+
+    from drivers.base import DriverContext, DriverError
+    from drivers.pci1716 import Pci1716Driver, Pci1716Settings
+    from rtloop.errors import RunFault
+
+    _expect_kind(rig, args, "pci1716")
+    if args.tcp or args.pty:
+        raise BadInputError("--tcp/--pty", None, "the DAQ card emulator is in-process with its driver")
+    s = rig.driver_settings
+    assert isinstance(s, Pci1716Settings)
+    s = s.model_copy(update={"backend": "emulated"})
+    context = DriverContext(now=time.monotonic, base_dir=rig.base_dir, plant=_rig_plant(rig))
+    driver = Pci1716Driver(s, context)
+    period_s = rig.config.loop.period_s
+    ticks = 0
+    x_lo = f_lo = math.inf
+    x_hi = f_hi = -math.inf
+    try:
+        with driver:
+            info = {
+                "device": "daq",
+                "rig": str(args.rig),
+                "transport": "in-process",
+                "card": driver.describe(),
+            }
+            card = driver.describe()
+            emit(
+                args,
+                info,
+                f"daq card emulator ({card['board']}) behind the pci1716 driver; self-check loop at "
+                f"{1.0 / period_s:g} Hz until interrupted",
+            )
+            lim = driver.limits
+            mid, amp = 0.5 * (lim.u_min_v + lim.u_max_v), 0.4 * (lim.u_max_v - lim.u_min_v)
+            t0 = time.monotonic()
+            deadline = t0
+            end = math.inf if args.duration is None else t0 + args.duration
+            while not stop.event.is_set() and deadline < end:
+                m = driver.read()
+                driver.write(mid + amp * math.sin(2.0 * math.pi * (m.t_s - t0)))  # 1 Hz over 10..90 %
+                ticks += 1
+                x_lo, x_hi = min(x_lo, m.x_um), max(x_hi, m.x_um)
+                if math.isfinite(m.f_n):
+                    f_lo, f_hi = min(f_lo, m.f_n), max(f_hi, m.f_n)
+                deadline += period_s
+                delay = deadline - time.monotonic()
+                if delay > 0:
+                    stop.event.wait(delay)
+            driver.safe_state(rig.config.safety.safe_v)
+    except DriverError as exc:
+        raise RunFault(f"daq self-check: {exc}") from None
+    sys.stderr.write(
+        f"daq self-check: {ticks} ticks, x in [{x_lo:.3f}, {x_hi:.3f}] µm, F in [{f_lo:.3f}, {f_hi:.3f}] N\n"
+    )
+    return EXIT_INTERRUPTED if stop.signal is not None else EXIT_OK
+
+
+def _cmd_virtual_device(args: argparse.Namespace) -> int:
+    from rtloop.config import load_rig
+
+    if args.duration is not None and not args.duration > 0:
+        raise BadInputError("--duration", str(args.duration), "expected a number of seconds > 0")
+    rig = load_rig(args.rig, args.overrides)
+    serve = {"gcs": _serve_gcs, "can": _serve_can, "daq": _serve_daq}[args.device]
+    with _StopSignals() as stop:
+        return serve(args, rig, stop)
+
+
+def _add_virtual_device(sub: Any) -> None:
+    p = sub.add_parser(
+        "virtual-device",
+        help="serve a virtual device (the rig's plant behind a DAQ card, GCS controller or CAN node)",
+        description="Serve one virtual device until SIGINT/SIGTERM (or --duration). As soon as it is ready "
+        "it prints where it listens (with --json as one JSON line). gcs: TCP (default 127.0.0.1:50000) or a "
+        "pseudo-terminal; can: the rig's driver.interface/channel; daq: the card emulator is in-process with "
+        "the pci1716 driver, so this runs the driver against it in a self-check loop at the rig's period.",
+    )
+    p.add_argument("device", choices=["daq", "gcs", "can"], help="which device")
+    p.add_argument("--rig", required=True, help="rig file (TOML): its [plant], and [driver] for can/daq")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--tcp", metavar="HOST:PORT", help="gcs: listen here (port 0: any free port)")
+    where.add_argument("--pty", action="store_true", help="gcs: serve a pseudo-terminal instead of TCP")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (exit 0)")
+    _add_set(p)
+    _add_json(p)
+    p.set_defaults(handler=_cmd_virtual_device)
+
+
 # =========================================================================================== main
-COMMANDS: list[Callable[[Any], None]] = [_add_config]
+COMMANDS: list[Callable[[Any], None]] = [_add_config, _add_virtual_device]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,8 +1,8 @@
 """A virtual piezo controller speaking a subset of PI's GCS 2.0 ASCII protocol, over TCP and a
 pseudo-terminal.
 
-One axis (``1``) drives the plant's stack through piezo channel ``1``. Commands (case-insensitive mnemonics,
-arguments separated by spaces, one command per line, LF-terminated):
+One axis (``1`` by default) drives the plant's stack through one piezo channel (``1``). Commands
+(case-insensitive mnemonics, arguments separated by spaces, one command per line, LF-terminated):
 
 ==========  ===========================================================================================
 ``*IDN?``   identification
@@ -127,8 +127,12 @@ class GcsController:
         plant: PlantLike,
         now: Callable[[], float] = time.monotonic,
         servo: ServoSettings | None = None,
+        axis: str = AXIS,
+        channel: str = CHANNEL,
     ) -> None:
         self.clock = ClockedPlant(plant, now)
+        self.axis = axis
+        self.channel = channel
         self.servo = servo or ServoSettings()
         lo, hi = plant.u_range_v
         self.u_min_v, self.u_max_v = float(lo), float(hi)
@@ -207,8 +211,9 @@ class GcsController:
             self._set_error(E_UNKNOWN_COMMAND)
             return b""
 
-    def _axes(self, args: list[str], ids: tuple[str, ...] = (AXIS,)) -> list[str] | None:
+    def _axes(self, args: list[str], ids: tuple[str, ...] | None = None) -> list[str] | None:
         """Ids of a query (all when none are given); None (error 15) for an unknown one."""
+        ids = ids or (self.axis,)
         if not args:
             return list(ids)
         for a in args:
@@ -224,7 +229,7 @@ class GcsController:
             return None
         out = []
         for i in range(0, len(args), 2):
-            if args[i] != AXIS:
+            if args[i] != self.axis:
                 self._set_error(E_INVALID_AXIS)
                 return None
             v = _number(args[i + 1])
@@ -254,7 +259,7 @@ class GcsController:
         if args and not (len(args) == 1 and args[0].upper() == "ALL"):
             self._set_error(E_PARAM_SYNTAX)
             return b""
-        return multiline([AXIS])
+        return multiline([self.axis])
 
     def _hlp(self, args: list[str]) -> bytes:
         return multiline(HELP)
@@ -301,7 +306,7 @@ class GcsController:
         return b"" if ids is None else self._values(ids, lambda _: _fmt(self.sva_v))
 
     def _vol_q(self, args: list[str]) -> bytes:
-        ids = self._axes(args, (CHANNEL,))
+        ids = self._axes(args, (self.channel,))
         if ids is None:
             return b""
         self._advance()
