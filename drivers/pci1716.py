@@ -241,7 +241,7 @@ class Pci1716Driver(Driver):
             n = be.errno()
             raise TransportError(
                 f"{self.s.device}: cannot open the comedi device: {be.strerror(n)}; is the kernel driver "
-                "loaded and comedi_config run? (docs/hardware-pci1716.md)"
+                "loaded (modprobe adv_pci1710; comedi_config on old comedi)? See docs/hardware-pci1716.md"
             )
         self.backend = be
         try:
