@@ -25,7 +25,9 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 import re
+import select
 import socket
 import time
 from typing import Any
@@ -120,11 +122,15 @@ def reply_lines(reply: bytes) -> list[str]:
 
 
 class ReplyReader:
-    """Replies from a pyserial port, split on the GCS line terminator, with a deadline.
+    """The byte stream of a pyserial port: writes, and replies split on the GCS line terminator.
 
-    ``read_reply`` returns one whole reply without its final LF (internal ``" \\n"`` separators kept).
-    The buffer is preallocated and reused; a reply longer than ``MAX_REPLY_BYTES`` is discarded with a
-    :class:`DeviceReplyError`.
+    ``read_reply`` returns one whole reply without its final LF (internal ``" \\n"`` separators kept), or
+    raises :class:`DriverTimeout` at its deadline; a reply longer than ``MAX_REPLY_BYTES`` is dropped
+    with a :class:`DeviceReplyError`. pyserial opens the port (any URL); when the port has a file
+    descriptor (serial devices, pseudo-terminals, ``socket://``), the tick reads and writes that
+    descriptor with ``poll`` and ``os.read``/``os.write``: pyserial's own ``read``/``write`` build a
+    timeout object and call ``select`` several times per call, which measured 40 µs more per round trip
+    on loopback than the exchange itself. Ports without one (``loop://``) go through pyserial.
     """
 
     def __init__(self, port: Any, where: str) -> None:
@@ -132,13 +138,55 @@ class ReplyReader:
         self.where = where
         self.buf = bytearray()
         self._scan = 0  # bytes of buf already known to hold no final LF
+        self.fd: int | None = None
+        try:
+            fd = port.fileno()
+        except (AttributeError, OSError, ValueError, serial.SerialException):
+            fd = None
+        if isinstance(fd, int) and fd >= 0:
+            self.fd = fd
+            os.set_blocking(fd, False)
+            self._poll_in = select.poll()
+            self._poll_in.register(fd, select.POLLIN | select.POLLERR | select.POLLHUP)
+            self._poll_out = select.poll()
+            self._poll_out.register(fd, select.POLLOUT | select.POLLERR | select.POLLHUP)
 
+    # ---------------------------------------------------------------- writing
+    def write(self, data: bytes, timeout_s: float = 0.5) -> None:
+        """All of ``data``; :class:`TransportError` when the port fails or stays full for ``timeout_s``."""
+        fd = self.fd
+        if fd is None:
+            try:
+                self.port.write(data)
+            except (serial.SerialException, OSError) as exc:
+                raise TransportError(f"{self.where}: write failed: {exc}") from None
+            return
+        view = memoryview(data)
+        while view:
+            try:
+                n = os.write(fd, view)
+            except BlockingIOError:
+                if not self._poll_out.poll(timeout_s * 1000.0):
+                    raise TransportError(f"{self.where}: write failed: output stays full") from None
+                continue
+            except OSError as exc:
+                raise TransportError(f"{self.where}: write failed: {exc.strerror or exc}") from None
+            view = view[n:]
+
+    # ---------------------------------------------------------------- reading
     def clear(self) -> None:
         """Forget buffered input and whatever the port holds now."""
         self.buf.clear()
         self._scan = 0
         try:
-            self.port.reset_input_buffer()
+            if self.fd is None:
+                self.port.reset_input_buffer()
+                return
+            while self._poll_in.poll(0):
+                if not os.read(self.fd, 65536):
+                    raise TransportError(f"{self.where}: connection closed by the other end")
+        except BlockingIOError:
+            return
         except (serial.SerialException, OSError) as exc:
             raise TransportError(f"{self.where}: {exc}") from None
 
@@ -158,30 +206,45 @@ class ReplyReader:
             self._scan = 0
             return reply
 
-    def read_reply(self, deadline: float) -> bytes:
-        """The next reply; :class:`DriverTimeout` at ``deadline`` (time.monotonic), TransportError when
-        the port fails."""
-        reply = self._take()
-        if reply is not None:
-            return reply
-        port = self.port
-        while True:
+    def _fill(self, deadline: float) -> None:
+        """Append what arrives before ``deadline`` (maybe nothing)."""
+        fd = self.fd
+        if fd is None:
+            port = self.port
             try:
                 n = port.in_waiting
                 chunk = port.read(n if n > 0 else 1)
             except (serial.SerialException, OSError) as exc:
                 raise TransportError(f"{self.where}: {exc}") from None
-            if chunk:
-                self.buf += chunk
-                reply = self._take()
-                if reply is not None:
-                    return reply
-                if len(self.buf) > MAX_REPLY_BYTES:
-                    self.buf.clear()
-                    self._scan = 0
-                    raise DeviceReplyError(f"{self.where}: reply longer than {MAX_REPLY_BYTES} bytes")
+        else:
+            left_ms = (deadline - time.monotonic()) * 1000.0
+            if not self._poll_in.poll(max(left_ms, 0.0)):
+                return
+            try:
+                chunk = os.read(fd, 65536)
+            except BlockingIOError:
+                return
+            except OSError as exc:
+                raise TransportError(f"{self.where}: read failed: {exc.strerror or exc}") from None
+            if not chunk:
+                raise TransportError(f"{self.where}: connection closed by the other end")
+        if chunk:
+            self.buf += chunk
+
+    def read_reply(self, deadline: float) -> bytes:
+        """The next reply; :class:`DriverTimeout` at ``deadline`` (time.monotonic), TransportError when
+        the port fails."""
+        while True:
+            reply = self._take()
+            if reply is not None:
+                return reply
+            if len(self.buf) > MAX_REPLY_BYTES:
+                self.buf.clear()
+                self._scan = 0
+                raise DeviceReplyError(f"{self.where}: reply longer than {MAX_REPLY_BYTES} bytes")
             if time.monotonic() >= deadline:
                 raise DriverTimeout(f"{self.where}: no complete reply within the timeout")
+            self._fill(deadline)
 
 
 class GcsSettings(DriverSettings):
@@ -237,11 +300,12 @@ class GcsDriver(Driver):
 
     # ------------------------------------------------------------------ plumbing
     def _send(self, data: bytes) -> None:
+        assert self.reader is not None
         try:
-            self.port.write(data)
-        except (serial.SerialException, OSError) as exc:
+            self.reader.write(data, max(self.s.timeout_s, 0.5))
+        except TransportError:
             self._desync = True
-            raise TransportError(f"{self.s.url}: write failed: {exc}") from None
+            raise
 
     def _reply(self, timeout_s: float) -> bytes:
         assert self.reader is not None
@@ -382,14 +446,12 @@ class GcsDriver(Driver):
             self._send(b"SVA %s %.4f\n" % (self._axis, v))
 
     def safe_state(self, safe_v: float = 0.0) -> None:
-        """``SVA`` the safe voltage at once and drop the stream state (a stale answer cannot matter now)."""
+        """``SVA`` the safe voltage at once, without ``ERR?``: there is no one left to act on an error."""
         if self.port is None:
             return
-        try:
+        with contextlib.suppress(TransportError, serial.SerialException, OSError):
             self._send(b"SVA %s %.4f\n" % (self._axis, self._limits.clamp(safe_v)))
-            self.port.flush()
-        except (TransportError, serial.SerialException, OSError):
-            pass
+            self.port.flush()  # a serial line: wait until the bytes are out
 
 
 def _raise_gcs_error(where: str, code: int) -> None:

@@ -250,6 +250,7 @@ def _add_identify(sub: Any) -> None:
 # =========================================================================================== bench
 BENCH_SUBJECTS: dict[str, str] = {
     "hysteresis": "rtloop.bench.hysteresis",
+    "drivers": "rtloop.bench.drivers",
 }
 
 
