@@ -22,7 +22,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, ClassVar
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 # Measurement.status bit flags.
 STATUS_OK = 0
@@ -88,6 +88,24 @@ class DriverSettings(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     timeout_s: float = 0.05
+
+
+class OutputRangeSettings(DriverSettings):
+    """Settings of a device that takes its voltage range from the rig file (a controller that amplifies
+    itself: GCS, CAN); ``limits`` is that range."""
+
+    u_min_v: float = Field(-20.0, description="the device's output voltage range, low end (V)")
+    u_max_v: float = Field(120.0, description="the device's output voltage range, high end (V)")
+
+    @model_validator(mode="after")
+    def _output_range(self) -> OutputRangeSettings:
+        if not self.u_max_v > self.u_min_v:
+            raise ValueError(f"u_max_v ({self.u_max_v}) must be greater than u_min_v ({self.u_min_v})")
+        return self
+
+    def limits(self) -> HardwareLimits:
+        """The output range as the driver clamps to it."""
+        return HardwareLimits(self.u_min_v, self.u_max_v)
 
 
 @dataclass(slots=True)

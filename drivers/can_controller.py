@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import can
-from pydantic import Field, model_validator
+from pydantic import Field
 
 from drivers.base import (
     STATUS_NO_LOAD,
@@ -43,6 +43,7 @@ from drivers.base import (
     DriverTimeout,
     HardwareLimits,
     Measurement,
+    OutputRangeSettings,
     TransportError,
 )
 
@@ -226,8 +227,9 @@ class FrameLayout:
         return {name: s.decode(le, be) for name, s in self.signals.items()}
 
 
-def load_layouts(dbc_path: Path, id_offset: int = 0) -> tuple[dict[str, FrameLayout], dict[int, str]]:
-    """The four protocol messages of a DBC file, compiled, and the STATUS fault-code names.
+def protocol_messages(dbc_path: Path) -> dict[str, Any]:
+    """The four protocol messages (``cantools`` Message objects) of a DBC file, checked against the
+    contract: present, with their signals, 8 bytes long except SYNC (the checksum sits in byte 7).
 
     Raises :class:`DbcError` (one line naming the file and what is wrong)."""
     import cantools
@@ -243,27 +245,31 @@ def load_layouts(dbc_path: Path, id_offset: int = 0) -> tuple[dict[str, FrameLay
     except Exception as exc:  # cantools raises its own and pyparsing's errors for a broken file
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise DbcError(f"{dbc_path}: not a readable DBC file ({first})") from None
-    layouts: dict[str, FrameLayout] = {}
-    fault_names: dict[int, str] = {}
+    out: dict[str, Any] = {}
     for name, wanted in REQUIRED_SIGNALS.items():
         try:
             msg = db.get_message_by_name(name)
         except KeyError:
             raise DbcError(f"{dbc_path}: message {name} is missing") from None
-        layout = FrameLayout.from_cantools(msg, id_offset)
+        names = {s.name for s in msg.signals}
         for sig in wanted:
-            if sig not in layout.signals:
+            if sig not in names:
                 raise DbcError(f"{dbc_path}: message {name} has no signal {sig}")
-        if name != SYNC and layout.dlc != 8:
+        if name != SYNC and msg.length != 8:
             raise DbcError(f"{dbc_path}: message {name} must be 8 bytes (checksum in byte 7)")
-        layouts[name] = layout
-        if name == STATUS:
-            choices: dict[Any, Any] = dict(msg.get_signal_by_name("FAULT_CODE").choices or {})
-            fault_names = {int(k): str(v) for k, v in choices.items()}
-    return layouts, fault_names
+        out[name] = msg
+    return out
 
 
-class CanSettings(DriverSettings):
+def load_layouts(dbc_path: Path, id_offset: int = 0) -> tuple[dict[str, FrameLayout], dict[int, str]]:
+    """The protocol messages of a DBC file compiled for the tick, and the STATUS fault-code names."""
+    msgs = protocol_messages(dbc_path)
+    layouts = {name: FrameLayout.from_cantools(msg, id_offset) for name, msg in msgs.items()}
+    choices: dict[Any, Any] = dict(msgs[STATUS].get_signal_by_name("FAULT_CODE").choices or {})
+    return layouts, {int(k): str(v) for k, v in choices.items()}
+
+
+class CanSettings(OutputRangeSettings):
     """``[driver]`` of a CAN rig (``kind = "can"``)."""
 
     interface: str = Field("socketcan", description="python-can interface name")
@@ -276,16 +282,8 @@ class CanSettings(DriverSettings):
     )
     dbc: str = Field("rtloop.dbc", description="DBC file describing the frames (relative to the rig file)")
     id_offset: int = Field(0, ge=0, le=0x700, description="added to every frame id (several stages, one bus)")
-    u_min_v: float = Field(-20.0, description="the stage's voltage range, low end (V)")
-    u_max_v: float = Field(120.0, description="the stage's voltage range, high end (V)")
     error_frames_allowed: int = Field(0, ge=0, description="error frames tolerated before a fault")
     open_timeout_s: float = Field(1.0, gt=0.0, description="time the stage has to answer at open (s)")
-
-    @model_validator(mode="after")
-    def _check(self) -> CanSettings:
-        if not self.u_max_v > self.u_min_v:
-            raise ValueError("u_max_v must be greater than u_min_v")
-        return self
 
     def resolved_channel(self) -> str:
         """``channel``, or the interface's usual one."""
@@ -403,7 +401,7 @@ class CanDriver(Driver):
         super().__init__(settings, context)
         assert isinstance(settings, CanSettings)
         self.s: CanSettings = settings
-        self._limits = HardwareLimits(settings.u_min_v, settings.u_max_v)
+        self._limits = settings.limits()
         self.where = f"CAN {settings.interface}:{settings.resolved_channel()}"
         self.bus: can.BusABC | None = None
         self.decoder: FrameDecoder | None = None

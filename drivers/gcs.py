@@ -45,6 +45,7 @@ from drivers.base import (
     DriverTimeout,
     HardwareLimits,
     Measurement,
+    OutputRangeSettings,
     TransportError,
 )
 
@@ -247,7 +248,7 @@ class ReplyReader:
             self._fill(deadline)
 
 
-class GcsSettings(DriverSettings):
+class GcsSettings(OutputRangeSettings):
     """``[driver]`` of a GCS controller rig (``kind = "gcs"``)."""
 
     url: str = Field(
@@ -256,8 +257,6 @@ class GcsSettings(DriverSettings):
     baudrate: int = Field(115200, gt=0, description="serial baud rate (ignored by socket://)")
     axis: str = Field("1", description="GCS axis id of the stage (POS?, SVA, SVO)")
     channel: int = Field(1, ge=1, description="piezo output channel (VOL?)")
-    u_min_v: float = Field(-20.0, description="the controller's open-loop voltage range, low end (V)")
-    u_max_v: float = Field(120.0, description="the controller's open-loop voltage range, high end (V)")
     err_check_every: int = Field(
         1, ge=0, description="ERR? piggybacked on every n-th setpoint; 0: only at open and close"
     )
@@ -267,8 +266,6 @@ class GcsSettings(DriverSettings):
     def _check(self) -> GcsSettings:
         if _ID.fullmatch(self.axis) is None:
             raise ValueError(f"axis must be 1-16 letters, digits or _, got {self.axis!r}")
-        if not self.u_max_v > self.u_min_v:
-            raise ValueError("u_max_v must be greater than u_min_v")
         return self
 
 
@@ -282,7 +279,7 @@ class GcsDriver(Driver):
         super().__init__(settings, context)
         assert isinstance(settings, GcsSettings)
         self.s: GcsSettings = settings
-        self._limits = HardwareLimits(settings.u_min_v, settings.u_max_v)
+        self._limits = settings.limits()
         self.port: Any = None
         self.reader: ReplyReader | None = None
         self.idn = b""

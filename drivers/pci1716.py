@@ -156,6 +156,7 @@ class Pci1716Driver(Driver):
         self._ax: _Channel | None = None
         self._af: _Channel | None = None
         self._aref = AREFS[settings.ai_aref]
+        self._status = STATUS_OK  # the status bits of the sample being read
         self._limits = _limits(settings.ao_range_v, settings)
         self.u_written_v = math.nan  # the stack voltage the last code stands for (after quantization)
 
@@ -267,31 +268,33 @@ class Pci1716Driver(Driver):
             be.close()
 
     # ------------------------------------------------------------------ hot path
+    def _sample_v(self, ch: _Channel) -> float:
+        """One conversion on ``ch`` (V at the card); flags a code at either end of the range."""
+        be = self.backend
+        assert be is not None
+        code = be.data_read(ch.subdevice, ch.channel, ch.range_index, self._aref)
+        if code < 0:
+            raise self._error(f"comedi_data_read(subdevice {ch.subdevice}, channel {ch.channel})")
+        if code == 0 or code == ch.maxdata:
+            self._status |= STATUS_SATURATED
+        return to_phys(code, ch.range, ch.maxdata)
+
     def read(self) -> Measurement:
-        be, cx = self.backend, self._ax
-        if be is None or cx is None:
+        cx = self._ax
+        if self.backend is None or cx is None:
             raise TransportError(f"{self.s.device}: read before open")
         m = self.measurement
         m.t_s = self.context.now()  # the sampling instant: conversions start right after
-        status = STATUS_OK
-        code = be.data_read(cx.subdevice, cx.channel, cx.range_index, self._aref)
-        if code < 0:
-            raise self._error(f"comedi_data_read(subdevice {cx.subdevice}, channel {cx.channel})")
-        if code == 0 or code == cx.maxdata:
-            status |= STATUS_SATURATED
-        m.x_um = self.s.x_um_per_v * to_phys(code, cx.range, cx.maxdata) + self.s.x_offset_um
+        self._status = STATUS_OK
+        s = self.s
+        m.x_um = s.x_um_per_v * self._sample_v(cx) + s.x_offset_um
         cf = self._af
         if cf is None:
             m.f_n = math.nan
-            status |= STATUS_NO_LOAD
+            self._status |= STATUS_NO_LOAD
         else:
-            code = be.data_read(cf.subdevice, cf.channel, cf.range_index, self._aref)
-            if code < 0:
-                raise self._error(f"comedi_data_read(subdevice {cf.subdevice}, channel {cf.channel})")
-            if code == 0 or code == cf.maxdata:
-                status |= STATUS_SATURATED
-            m.f_n = self.s.f_n_per_v * to_phys(code, cf.range, cf.maxdata) + self.s.f_offset_n
-        m.status = status
+            m.f_n = s.f_n_per_v * self._sample_v(cf) + s.f_offset_n
+        m.status = self._status
         return m
 
     def write(self, volts: float) -> None:

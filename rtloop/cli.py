@@ -326,13 +326,18 @@ def _rig_plant(rig: Any) -> Any:
     return make_plant(rig.config.plant, rig.base_dir)
 
 
-def _expect_kind(rig: Any, args: argparse.Namespace, kind: str) -> None:
+def _device_settings(args: argparse.Namespace, rig: Any, kind: str, no_endpoint: str) -> Any:
+    """The rig's driver settings for a device that serves the driver ``kind`` and takes no
+    ``--tcp``/``--pty`` (``no_endpoint`` says why)."""
     if rig.config.driver.kind != kind:
         raise BadInputError(
             args.rig,
             "driver.kind",
             f"expected {kind!r} for a {args.device} virtual device, got {rig.config.driver.kind!r}",
         )
+    if args.tcp or args.pty:
+        raise BadInputError("--tcp/--pty", None, no_endpoint)
+    return rig.driver_settings
 
 
 def _serve_gcs(args: argparse.Namespace, rig: Any, stop: _StopSignals) -> int:
@@ -370,10 +375,7 @@ def _serve_can(args: argparse.Namespace, rig: Any, stop: _StopSignals) -> int:
     from drivers.can_controller import CanSettings, DbcError, open_bus
     from sim_backends.virtual.can_node import CanNode
 
-    _expect_kind(rig, args, "can")
-    if args.tcp or args.pty:
-        raise BadInputError("--tcp/--pty", None, "a CAN node serves the rig's bus (driver.interface)")
-    s = rig.driver_settings
+    s = _device_settings(args, rig, "can", "a CAN node serves the rig's bus (driver.interface)")
     assert isinstance(s, CanSettings)
     try:
         bus = open_bus(s)
@@ -410,10 +412,7 @@ def _serve_daq(args: argparse.Namespace, rig: Any, stop: _StopSignals) -> int:
     from drivers.pci1716 import Pci1716Driver, Pci1716Settings
     from rtloop.errors import RunFault
 
-    _expect_kind(rig, args, "pci1716")
-    if args.tcp or args.pty:
-        raise BadInputError("--tcp/--pty", None, "the DAQ card emulator is in-process with its driver")
-    s = rig.driver_settings
+    s = _device_settings(args, rig, "pci1716", "the DAQ card emulator is in-process with its driver")
     assert isinstance(s, Pci1716Settings)
     s = s.model_copy(update={"backend": "emulated"})
     context = DriverContext(now=time.monotonic, base_dir=rig.base_dir, plant=_rig_plant(rig))

@@ -40,6 +40,7 @@ from drivers.can_controller import (
 )
 from sim_backends.virtual.can_node import CanNode
 from tests.conftest import CONFIGS
+from tests.driver_loops import square_wave_loop
 from tests.plant_double import FirstOrderPlant
 
 DBC = CONFIGS / "rtloop.dbc"
@@ -227,30 +228,12 @@ def rig() -> Iterator[Rig]:
     r.close()
 
 
-def _loop(d: CanDriver, ticks: int, period_s: float = 1e-3) -> list[tuple[float, float, float]]:
-    """Fixed-rate loop, 80 V / 10 V alternating every 100 ticks; settled (u, x, F) at each half's end."""
-    settled = []
-    deadline = time.monotonic()
-    u = 0.0
-    for k in range(ticks):
-        m = d.read()
-        if k % 100 == 99:
-            settled.append((u, m.x_um, m.f_n))
-        u = 80.0 if (k // 100) % 2 == 0 else 10.0
-        d.write(u)
-        deadline += period_s
-        delay = deadline - time.monotonic()
-        if delay > 0:
-            time.sleep(delay)
-    return settled
-
-
 def test_driver_follows_the_stage_on_the_virtual_bus(rig: Rig) -> None:
     with rig.driver() as d:
-        settled = _loop(d, 1000)
+        settled = square_wave_loop(d, 1000)
         assert d.node_state == 2  # RUNNING, from the node's STATUS frames
         assert d.u_measured_v == pytest.approx(settled[-1][0], abs=1e-3) or d.u_measured_v in (80.0, 10.0)
-    for u, x, f in settled[1:]:
+    for u, x, f, _ in settled[1:]:
         assert x == pytest.approx(0.15 * u, abs=1e-4)  # DBC resolution 0.1 nm; settled
         assert f == pytest.approx(0.5 * 0.15 * u, abs=2e-3)  # load cell, DBC resolution 2 mN
     assert rig.node.counter_errors == 0
@@ -260,8 +243,8 @@ def test_driver_over_udp_multicast() -> None:
     r = Rig("udp_multicast", channel="239.74.163.77")
     try:
         with r.driver() as d:
-            settled = _loop(d, 300)
-        for u, x, _ in settled[1:]:
+            settled = square_wave_loop(d, 300)
+        for u, x, _, _ in settled[1:]:
             assert x == pytest.approx(0.15 * u, abs=1e-4)
     finally:
         r.close()
@@ -269,7 +252,7 @@ def test_driver_over_udp_multicast() -> None:
 
 def test_node_stopped_mid_run_is_a_timeout(rig: Rig) -> None:
     with rig.driver(timeout_s=0.05) as d:
-        _loop(d, 20)
+        square_wave_loop(d, 20)
         rig.node.stop()
         with pytest.raises(DriverTimeout, match="no FEEDBACK"):
             d.read()

@@ -23,6 +23,7 @@ from drivers.base import (
 )
 from drivers.gcs import GcsDriver, GcsSettings, ReplyReader, parse_error_code, parse_value
 from sim_backends.virtual.gcs import GcsController, GcsServer
+from tests.driver_loops import square_wave_loop
 from tests.plant_double import FirstOrderPlant
 
 
@@ -64,25 +65,6 @@ def _driver(url: str, **settings: object) -> GcsDriver:
 def _url(srv: GcsServer) -> str:
     assert srv.address is not None
     return f"socket://{srv.address[0]}:{srv.address[1]}"
-
-
-def _square_wave_loop(d: GcsDriver, ticks: int, period_s: float = 1e-3) -> list[tuple[float, float, float]]:
-    """A fixed-rate loop (absolute deadlines): 80 V and 10 V alternating every 100 ticks; returns
-    (commanded V, x µm, VOL? V) at the end of each half period, when the stage has settled."""
-    settled = []
-    deadline = time.monotonic()
-    u = 0.0
-    for k in range(ticks):
-        m = d.read()
-        if k % 100 == 99:
-            settled.append((u, m.x_um, d.u_measured_v))
-        u = 80.0 if (k // 100) % 2 == 0 else 10.0
-        d.write(u)
-        deadline += period_s
-        delay = deadline - time.monotonic()
-        if delay > 0:
-            time.sleep(delay)
-    return settled
 
 
 # ------------------------------------------------------------------------------- parser
@@ -175,11 +157,11 @@ def test_fuzz_reply_reader_yields_replies_or_typed_errors(chunks: list[bytes]) -
 def test_driver_over_tcp_follows_the_stage(server: GcsServer) -> None:
     with _driver(_url(server)) as d:
         assert b"GCS 2.0" in d.idn
-        settled = _square_wave_loop(d, 1000)
+        settled = square_wave_loop(d, 1000)
         m = d.read()
     assert m.status == STATUS_NO_LOAD and math.isnan(m.f_n)
     assert len(settled) == 10
-    for u, x, vol in settled[1:]:
+    for u, x, _, vol in settled[1:]:
         assert vol == pytest.approx(u, abs=1e-6)
         assert x == pytest.approx(0.15 * u, abs=1e-5)  # 100 time constants: settled to 6 decimals
 
@@ -190,8 +172,8 @@ def test_driver_over_a_pseudo_terminal() -> None:
     srv.start()
     try:
         with _driver(path, baudrate=115200) as d:
-            settled = _square_wave_loop(d, 400)
-        for u, x, vol in settled[1:]:
+            settled = square_wave_loop(d, 400)
+        for u, x, _, vol in settled[1:]:
             assert vol == pytest.approx(u, abs=1e-6) and x == pytest.approx(0.15 * u, abs=1e-5)
     finally:
         srv.stop()
@@ -212,7 +194,7 @@ def test_unreachable_controller_is_a_transport_error() -> None:
 def test_socket_closed_mid_run(server: GcsServer) -> None:
     d = _driver(_url(server))
     with d:
-        _square_wave_loop(d, 50)
+        square_wave_loop(d, 50)
         server.stop()
         with pytest.raises((TransportError, DriverTimeout)) as ei:
             for _ in range(3):  # the first write may still land in the kernel's buffer

@@ -4,21 +4,19 @@ device in another process, SIGINT, and bad arguments → one line, exit 2."""
 from __future__ import annotations
 
 import json
-import os
 import random
-import select
-import signal
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
 from drivers.base import DriverContext
 from rtloop.config import load_rig
-from tests.conftest import CONFIGS, ROOT, run_cli
+from sim_backends.virtual.spawn import DeviceStartError, spawn_device, stop_device
+from tests.conftest import CONFIGS, run_cli
 
 
 def _needs_plant() -> None:
@@ -27,34 +25,16 @@ def _needs_plant() -> None:
     )
 
 
-def _start(*args: str) -> tuple[subprocess.Popen[str], dict[str, object]]:
+def _start(*args: str) -> tuple[subprocess.Popen[str], dict[str, Any]]:
     """``rtloop virtual-device ARGS --json`` in the background; its ready line, parsed."""
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "rtloop", "virtual-device", *args, "--json"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        cwd=ROOT,
-        env=env,
-    )
-    assert proc.stdout is not None
-    ready, _, _ = select.select([proc.stdout], [], [], 60.0)
-    if not ready:
-        proc.kill()
-        pytest.fail("the virtual device printed no ready line within 60 s")
-    line = proc.stdout.readline()
-    if not line:
-        _, err = proc.communicate(timeout=10)
-        pytest.fail(f"the virtual device exited: {err}")
-    return proc, json.loads(line)
+    try:
+        return spawn_device(*args, timeout_s=60.0)
+    except DeviceStartError as exc:
+        pytest.fail(str(exc))
 
 
 def _stop(proc: subprocess.Popen[str]) -> tuple[int, str]:
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=20)
-    return proc.returncode, err
+    return stop_device(proc)
 
 
 @pytest.fixture

@@ -24,8 +24,6 @@ from __future__ import annotations
 
 import json
 import os
-import select
-import signal
 import socket
 import subprocess
 import sys
@@ -91,35 +89,15 @@ class _Realtime:
 
 # ------------------------------------------------------------------------------- processes
 def _spawn(*args: str) -> tuple[subprocess.Popen[str], dict[str, Any]]:
-    """``rtloop virtual-device ARGS --json`` in the background and its ready line."""
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "rtloop", "virtual-device", *args, "--json"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        cwd=ROOT,
-        env=env,
-    )
-    assert proc.stdout is not None
-    ready, _, _ = select.select([proc.stdout], [], [], 120.0)
-    line = proc.stdout.readline() if ready else ""
-    if not line:
-        proc.kill()
-        _, err = proc.communicate(timeout=10)
-        raise RuntimeError(f"rtloop virtual-device {' '.join(args)} did not start: {err.strip()}")
-    return proc, json.loads(line)
+    from sim_backends.virtual.spawn import spawn_device
+
+    return spawn_device(*args)
 
 
 def _stop(proc: subprocess.Popen[str]) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
+    from sim_backends.virtual.spawn import stop_device
+
+    stop_device(proc)
 
 
 _ECHO_SERVER = r"""
@@ -331,6 +309,14 @@ def _driver_for(rig_name: str, overrides: list[str]) -> Any:
     return cls(rig.driver_settings, ctx)
 
 
+def _driver_figures(
+    rig_name: str, overrides: list[str], n: int, duration_s: float, baselines: dict[int, dict[str, Any]]
+) -> dict[str, Any]:
+    """Latency and loop rates of the rig's driver (its device already serving)."""
+    with _driver_for(rig_name, overrides) as d:
+        return {"latency": _latency(d, n), "rate": _rates(d, duration_s, baselines)}
+
+
 def _pairs_per_s_rounds(address: tuple[str, int], echo: tuple[str, int], n: int) -> dict[str, float]:
     """Device and echo request/response rates, interleaved over 5 rounds; medians and their ratio."""
     dev, ref = [], []
@@ -355,10 +341,8 @@ def bench_gcs(n: int, duration_s: float, baselines: dict[int, dict[str, Any]], r
         with _Realtime(rt):
             out.update(_pairs_per_s_rounds((host, port), ("127.0.0.1", echo_port), n))
             out["raw_pos_rtt"] = _raw_rtt(host, port, b"POS? 1\n", n)
-            d = _driver_for("rig-gcs.toml", [f"driver.url={info['url']}", "driver.timeout_s=0.1"])
-            with d:
-                out["latency"] = _latency(d, n)
-                out["rate"] = _rates(d, duration_s, baselines)
+            url = [f"driver.url={info['url']}", "driver.timeout_s=0.1"]
+            out.update(_driver_figures("rig-gcs.toml", url, n, duration_s, baselines))
         out["read_vs_raw_rtt"] = out["latency"]["read"]["median_us"] / out["raw_pos_rtt"]["median_us"]
     finally:
         _stop(proc)
@@ -416,10 +400,8 @@ def bench_can(n: int, duration_s: float, baselines: dict[int, dict[str, Any]], r
         out["device_fifo"] = rt and _fifo_process(proc.pid, LOOP_PRIORITY - 1)
         with _Realtime(rt):
             out["raw_sync_rtt"] = _raw_can_rtt(info["channel"], port, n)
-            d = _driver_for("rig-can.toml", [*sets, "driver.timeout_s=0.1"])
-            with d:
-                out["latency"] = _latency(d, n)
-                out["rate"] = _rates(d, duration_s, baselines)
+            overrides = [*sets, "driver.timeout_s=0.1"]
+            out.update(_driver_figures("rig-can.toml", overrides, n, duration_s, baselines))
         out["read_vs_raw_rtt"] = out["latency"]["read"]["median_us"] / out["raw_sync_rtt"]["median_us"]
     finally:
         _stop(proc)

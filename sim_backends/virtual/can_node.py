@@ -26,12 +26,11 @@ import can
 
 from drivers.can_controller import (
     FEEDBACK,
-    REQUIRED_SIGNALS,
     SETPOINT,
     STATUS,
     SYNC,
-    DbcError,
     frame_checksum,
+    protocol_messages,
 )
 from sim_backends.virtual.plant_link import ClockedPlant, PlantLike
 
@@ -52,27 +51,7 @@ class CanNode:
         status_period_s: float = 0.1,
         watchdog_s: float = 0.5,
     ) -> None:
-        import cantools
-
-        try:
-            db = cantools.database.load_file(str(dbc_path), database_format="dbc")
-        except FileNotFoundError:
-            raise DbcError(f"{dbc_path}: no such DBC file") from None
-        if not isinstance(db, cantools.database.can.Database):
-            raise DbcError(f"{dbc_path}: not a CAN database")
-        self.db = db
-        self.msgs: dict[str, Any] = {}
-        for name, signals in REQUIRED_SIGNALS.items():
-            try:
-                m = self.db.get_message_by_name(name)
-            except KeyError:
-                raise DbcError(f"{dbc_path}: message {name} is missing") from None
-            for sig in signals:
-                try:
-                    m.get_signal_by_name(sig)
-                except KeyError:
-                    raise DbcError(f"{dbc_path}: message {name} has no signal {sig}") from None
-            self.msgs[name] = m
+        self.msgs: dict[str, Any] = protocol_messages(dbc_path)
         self.ids = {name: int(m.frame_id) + id_offset for name, m in self.msgs.items()}
         self.bus = bus
         self.clock = ClockedPlant(plant, now)
