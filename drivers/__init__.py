@@ -15,6 +15,7 @@ from drivers.base import (
     DriverTimeout,
     HardwareLimits,
     Measurement,
+    OutputRangeSettings,
     TransportError,
 )
 from drivers.registry import available_kinds, driver_class
@@ -34,6 +35,7 @@ __all__ = [
     "DriverTimeout",
     "HardwareLimits",
     "Measurement",
+    "OutputRangeSettings",
     "TransportError",
     "available_kinds",
     "driver_class",
