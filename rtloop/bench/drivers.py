@@ -33,6 +33,8 @@ from typing import Any
 
 import numpy as np
 
+from drivers.base import DriverError
+
 ROOT = Path(__file__).resolve().parents[2]
 CONFIGS = ROOT / "configs"
 RATES_HZ = (500, 1000, 2000, 5000, 10000, 20000)
@@ -142,15 +144,20 @@ def _latency(driver: Any, n: int) -> dict[str, dict[str, float]]:
     for _ in range(n // 10):  # warm-up: caches, the device's first plant steps
         driver.read()
         driver.write(u)
+    errors = 0
     for _ in range(n):
         t0 = clock()
-        driver.read()
-        t1 = clock()
-        driver.write(u)
+        try:
+            driver.read()
+            t1 = clock()
+            driver.write(u)
+        except DriverError:  # counted; the sample is not a round trip
+            errors += 1
+            continue
         t2 = clock()
         reads.append(t1 - t0)
         ticks.append(t2 - t0)
-    return {"read": _stats_us(reads), "tick": _stats_us(ticks)}
+    return {"read": _stats_us(reads), "tick": _stats_us(ticks), "errors": {"n": errors}}
 
 
 def _run_at(driver: Any, rate_hz: float, duration_s: float) -> dict[str, Any]:
@@ -164,7 +171,8 @@ def _run_at(driver: Any, rate_hz: float, duration_s: float) -> dict[str, Any]:
     mid, amp = 0.5 * (lim.u_min_v + lim.u_max_v), 0.1 * (lim.u_max_v - lim.u_min_v)
     n_ticks = int(duration_s * rate_hz)
     spin_ns = SPIN_S * 1e9
-    long_ticks = late_wakes = 0
+    long_ticks = late_wakes = errors = 0
+    last_error = ""
     durations = np.empty(n_ticks, dtype=np.int64)
     worst_late_ns = 0
     deadline = clock() + period_ns
@@ -176,8 +184,12 @@ def _run_at(driver: Any, rate_hz: float, duration_s: float) -> dict[str, Any]:
         while clock() < deadline:
             pass
         start = clock()
-        driver.read()
-        driver.write(mid + (amp if (k // 100) % 2 else -amp))
+        try:
+            driver.read()
+            driver.write(mid + (amp if (k // 100) % 2 else -amp))
+        except DriverError as exc:  # a timeout under overload: counted, the loop goes on as the
+            errors += 1  # safety supervisor would let it for a few ticks
+            last_error = str(exc)
         end = clock()
         durations[done] = end - start
         done += 1
@@ -198,6 +210,8 @@ def _run_at(driver: Any, rate_hz: float, duration_s: float) -> dict[str, Any]:
         "duration_s": duration_s,
         "ticks": done,
         "overruns": long_ticks + late_wakes,
+        "driver_errors": errors,
+        "last_error": last_error,
         "long_ticks": long_ticks,
         "late_wakes": late_wakes,
         "worst_late_us": worst_late_ns / 1e3,
@@ -229,10 +243,12 @@ def _rates(driver: Any, duration_s: float, baselines: dict[int, dict[str, Any]])
         r = _run_at(driver, rate, duration_s)
         r["noop_overruns"] = baselines[rate]["overruns"]
         runs.append(r)
-        if r["tick_p50_us"] * 1e-6 * rate > 1.0:  # the median tick no longer fits: higher rates are moot
-            break
-    sustained = [r["rate_hz"] for r in runs if r["tick_p99_us"] * 1e-6 * r["rate_hz"] < 1.0]
-    clean = [r["rate_hz"] for r in runs if r["overruns"] == 0]
+        if r["tick_p50_us"] * 1e-6 * rate > 1.0 or r["driver_errors"]:
+            break  # the median tick no longer fits, or the device fell behind: higher rates are moot
+    sustained = [
+        r["rate_hz"] for r in runs if r["tick_p99_us"] * 1e-6 * r["rate_hz"] < 1.0 and not r["driver_errors"]
+    ]
+    clean = [r["rate_hz"] for r in runs if r["overruns"] == 0 and not r["driver_errors"]]
     return {
         "sustained_hz": max(sustained) if sustained else None,
         "overrun_free_hz": max(clean) if clean else None,
@@ -473,6 +489,7 @@ def _rate_table(r: dict[str, Any]) -> list[str]:
         f"p99.9 {x['tick_p999_us']:.0f} µs; "
         f"overruns {x['overruns']} ({x['long_ticks']} long ticks, {x['late_wakes']} late wakes); "
         f"no-op loop {x['noop_overruns']}"
+        + (f"; {x['driver_errors']} driver errors ({x['last_error']})" if x["driver_errors"] else "")
         for x in r["runs"]
     ]
 
