@@ -243,7 +243,7 @@ def _rates(driver: Any, duration_s: float, baselines: dict[int, dict[str, Any]])
         r = _run_at(driver, rate, duration_s)
         r["noop_overruns"] = baselines[rate]["overruns"]
         runs.append(r)
-        if r["tick_p50_us"] * 1e-6 * rate > 1.0 or r["driver_errors"]:
+        if r["tick_p50_us"] * 1e-6 * rate > 1.0 or r["driver_errors"] > 0.01 * r["ticks"]:
             break  # the median tick no longer fits, or the device fell behind: higher rates are moot
     sustained = [
         r["rate_hz"] for r in runs if r["tick_p99_us"] * 1e-6 * r["rate_hz"] < 1.0 and not r["driver_errors"]
@@ -312,6 +312,8 @@ def _raw_rtt(host: str, port: int, request: bytes, n: int) -> dict[str, float]:
 
 # ------------------------------------------------------------------------------- per driver
 def _driver_for(rig_name: str, overrides: list[str]) -> Any:
+    """The rig's driver. The benchmark gives it a 0.5 s timeout: the machine's own stalls (tens of ms on
+    a shared VM) must not end a measurement that is about the driver."""
     from drivers.base import DriverContext
     from drivers.registry import driver_class
     from rtloop.config import load_rig
@@ -357,7 +359,7 @@ def bench_gcs(n: int, duration_s: float, baselines: dict[int, dict[str, Any]], r
         with _Realtime(rt):
             out.update(_pairs_per_s_rounds((host, port), ("127.0.0.1", echo_port), n))
             out["raw_pos_rtt"] = _raw_rtt(host, port, b"POS? 1\n", n)
-            url = [f"driver.url={info['url']}", "driver.timeout_s=0.1"]
+            url = [f"driver.url={info['url']}", "driver.timeout_s=0.5"]
             out.update(_driver_figures("rig-gcs.toml", url, n, duration_s, baselines))
         out["read_vs_raw_rtt"] = out["latency"]["read"]["median_us"] / out["raw_pos_rtt"]["median_us"]
     finally:
@@ -369,7 +371,7 @@ def bench_gcs(n: int, duration_s: float, baselines: dict[int, dict[str, Any]], r
         if rt:
             _fifo_process(pty_proc.pid, LOOP_PRIORITY - 1)
         with _Realtime(rt):
-            d = _driver_for("rig-gcs.toml", [f"driver.url={pty_info['pty']}", "driver.timeout_s=0.1"])
+            d = _driver_for("rig-gcs.toml", [f"driver.url={pty_info['pty']}", "driver.timeout_s=0.5"])
             with d:
                 out["latency_pty"] = _latency(d, n)
     finally:
@@ -416,7 +418,7 @@ def bench_can(n: int, duration_s: float, baselines: dict[int, dict[str, Any]], r
         out["device_fifo"] = rt and _fifo_process(proc.pid, LOOP_PRIORITY - 1)
         with _Realtime(rt):
             out["raw_sync_rtt"] = _raw_can_rtt(info["channel"], port, n)
-            overrides = [*sets, "driver.timeout_s=0.1"]
+            overrides = [*sets, "driver.timeout_s=0.5"]
             out.update(_driver_figures("rig-can.toml", overrides, n, duration_s, baselines))
         out["read_vs_raw_rtt"] = out["latency"]["read"]["median_us"] / out["raw_sync_rtt"]["median_us"]
     finally:
