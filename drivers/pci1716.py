@@ -186,7 +186,7 @@ class Pci1716Driver(Driver):
         )
         e = s.emulator
         faults = EmulatorFaults(at_s=e.fault_at_s, call=e.fault_call, errno=e.fault_errno)
-        plant = make_plant(self.context.plant, self.context.base_dir, self.context.seed)
+        plant = make_plant(self.context.plant, self.context.base_dir)
         return EmulatedPci1716(plant, self.context.now, wiring, faults)
 
     def _error(self, call: str) -> TransportError:

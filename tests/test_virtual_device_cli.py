@@ -19,12 +19,6 @@ from sim_backends.virtual.spawn import DeviceStartError, spawn_device, stop_devi
 from tests.conftest import CONFIGS, run_cli
 
 
-def _needs_plant() -> None:
-    pytest.importorskip(
-        "sim_backends.plant", reason="the simulated plant (issue 3) is not on this branch yet"
-    )
-
-
 def _start(*args: str) -> tuple[subprocess.Popen[str], dict[str, Any]]:
     """``rtloop virtual-device ARGS --json`` in the background; its ready line, parsed."""
     try:
@@ -39,7 +33,6 @@ def _stop(proc: subprocess.Popen[str]) -> tuple[int, str]:
 
 @pytest.fixture
 def gcs_tcp() -> Iterator[tuple[subprocess.Popen[str], dict[str, object]]]:
-    _needs_plant()
     proc, info = _start("gcs", "--rig", str(CONFIGS / "rig-gcs.toml"), "--tcp", "127.0.0.1:0")
     yield proc, info
     if proc.poll() is None:
@@ -85,7 +78,6 @@ def test_gcs_over_tcp_serves_pipython_and_the_rig(
 
 
 def test_gcs_over_a_pty() -> None:
-    _needs_plant()
     proc, info = _start("gcs", "--rig", str(CONFIGS / "rig-gcs.toml"), "--pty")
     try:
         assert info["transport"] == "pty" and str(info["pty"]).startswith("/dev/")
@@ -103,7 +95,6 @@ def test_gcs_over_a_pty() -> None:
 
 
 def test_can_node_in_another_process_over_udp_multicast() -> None:
-    _needs_plant()
     port = 44000 + random.randrange(1000)
     overrides = ["--set", "driver.interface=udp_multicast", "--set", f"driver.bus_options.port={port}"]
     proc, info = _start("can", "--rig", str(CONFIGS / "rig-can.toml"), *overrides)
@@ -129,7 +120,6 @@ def test_can_node_in_another_process_over_udp_multicast() -> None:
 
 
 def test_daq_self_check_runs_for_its_duration() -> None:
-    _needs_plant()
     proc, info = _start("daq", "--rig", str(CONFIGS / "rig-pci1716.toml"), "--duration", "0.5")
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
@@ -161,7 +151,6 @@ def test_bad_arguments_are_one_line_exit_2(args: list[str], needle: str) -> None
     if "driver.dbc=nope.dbc" in args:
         # the bus opens before the DBC is read: use one every machine has
         args = [*args, "--set", "driver.interface=virtual"]
-        _needs_plant()
     r = run_cli("virtual-device", *args, timeout=60)
     assert r.returncode == 2, r.stderr
     lines = r.stderr.strip().splitlines()

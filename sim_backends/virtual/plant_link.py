@@ -17,10 +17,20 @@ from typing import Any, Protocol, runtime_checkable
 class PlantLike(Protocol):
     """What a virtual device needs of ``sim_backends.plant.Plant``."""
 
-    x_um: float  # latest sensor displacement (µm)
-    f_n: float  # latest load-cell force (N), nan without a load sensor
-    u_stack_v: float  # actual stack voltage (V)
-    t_s: float  # plant time (s)
+    @property
+    def x_um(self) -> float:
+        """Latest sensor displacement (µm)."""
+        ...
+
+    @property
+    def f_n(self) -> float:
+        """Latest load-cell force (N), nan without a load sensor."""
+        ...
+
+    @property
+    def u_stack_v(self) -> float:
+        """Actual stack voltage (V)."""
+        ...
 
     @property
     def u_range_v(self) -> tuple[float, float]:
@@ -33,19 +43,22 @@ class PlantLike(Protocol):
 
 
 def make_plant(plant: Any, base_dir: Path | None = None, seed: int | None = None) -> PlantLike:
-    """The plant for a rig's validated ``[plant]`` section (``sim_backends.plant.Plant``). An object that
-    already steps (a Plant built elsewhere, a test double) is used as it is."""
+    """The plant for a rig's ``[plant]`` section (a PlantConfig, or its dict): ``sim_backends.plant.Plant``,
+    with the section's own seed unless ``seed`` is given (as the sim driver does, so a virtual device and
+    ``rtloop simulate`` of one rig see the same noise). An object that already steps (a Plant built
+    elsewhere, a test double) is used as it is."""
     if isinstance(plant, PlantLike):
         return plant
-    import importlib
-
     from sim_backends.config import PlantConfig
+    from sim_backends.plant import Plant  # numba: imported only when a device needs a plant
 
-    # sim_backends.plant is the plant helper's module (issue 3); imported by name until it is on main
-    plant_cls = importlib.import_module("sim_backends.plant").Plant
-    config = plant if plant is not None else PlantConfig()
-    built: PlantLike = plant_cls(config, base_dir=base_dir or Path.cwd(), seed=seed)
-    return built
+    if plant is None:
+        config = PlantConfig()
+    elif isinstance(plant, PlantConfig):
+        config = plant
+    else:
+        config = PlantConfig.model_validate(plant)
+    return Plant(config, base_dir=base_dir, seed=seed)
 
 
 class ClockedPlant:
