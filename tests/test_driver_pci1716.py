@@ -261,6 +261,31 @@ def test_rig_file_runs_emulated_and_validates() -> None:
         d.read()
 
 
+def test_emulated_rig_reads_the_simulated_bench_to_one_code() -> None:
+    """The rig file's own [plant] (the real Plant) behind the card: what the driver reads is the bench's
+    sensor and load-cell outputs, digitised by the card — to half a code, on the virtual clock."""
+    from sim_backends.virtual.plant_link import make_plant
+
+    rig = load_rig(CONFIGS / "rig-pci1716.toml", ["driver.backend=emulated"])
+    s = rig.driver_settings
+    assert isinstance(s, Pci1716Settings)
+    clock = Clock()
+    plant = make_plant(rig.config.plant, rig.base_dir)
+    d = Pci1716Driver(s, DriverContext(now=clock, plant=plant, base_dir=rig.base_dir))
+    x_half_lsb = 0.5 * 20.0 / 0xFFFF * s.x_um_per_v
+    f_half_lsb = 0.5 * 20.0 / 0xFFFF * s.f_n_per_v
+    period_s = rig.config.loop.period_s
+    with d:
+        for k in range(2500):  # 0.5 s of rig time
+            clock.t = k * period_s
+            m = d.read()
+            assert abs(m.x_um - plant.x_um) <= x_half_lsb + 1e-12
+            assert abs(m.f_n - plant.f_n) <= f_half_lsb + 1e-12
+            d.write(40.0 + 30.0 * math.sin(2 * math.pi * 5.0 * clock.t))
+        assert plant.u_stack_v == pytest.approx(d.u_written_v, abs=1.0)  # the amplifier's lag aside
+    assert 10.0 < m.x_um < 80.0 and m.f_n > 0.0  # a 10..70 V sine on a 90 µm stack under preload
+
+
 @pytest.mark.parametrize(
     ("override", "field"),
     [
