@@ -261,6 +261,9 @@ class GcsSettings(OutputRangeSettings):
         1, ge=0, description="ERR? piggybacked on every n-th setpoint; 0: only at open and close"
     )
     resync_timeout_s: float = Field(0.5, gt=0.0, description="time allowed to resynchronise the stream (s)")
+    open_timeout_s: float = Field(
+        1.0, gt=0.0, description="time the controller has for each reply at open (s)"
+    )
 
     @model_validator(mode="after")
     def _check(self) -> GcsSettings:
@@ -357,7 +360,8 @@ class GcsDriver(Driver):
         self.reader = ReplyReader(port, s.url)
         try:
             self.reader.clear()
-            self.idn = self.query("*IDN?")
+            t_open = s.open_timeout_s
+            self.idn = self.query("*IDN?", t_open)
             if not self.idn.strip():
                 raise DeviceReplyError(f"{s.url}: empty reply to *IDN?")
             if self.idn.strip() == b"*IDN?":
@@ -365,13 +369,13 @@ class GcsDriver(Driver):
                     f"{s.url}: the port echoes what is sent (loop:// or a terminal in echo mode); "
                     "no controller answers"
                 )
-            self.query("ERR?")  # clears an error left from before; its value is history
-            axes = [a.strip() for a in reply_lines(self.query("SAI?"))]
+            self.query("ERR?", t_open)  # clears an error left from before; its value is history
+            axes = [a.strip() for a in reply_lines(self.query("SAI?", t_open))]
             if s.axis not in axes:
                 raise DeviceFault(f"{s.url}: axis {s.axis!r} is not among the controller's axes {axes}")
             self._send(b"SVO %s 0\n" % self._axis)  # open loop: SVA drives the voltage
             self._send(b"SVA %s %.4f\n" % (self._axis, self._limits.clamp(0.0)))
-            self.check_error()
+            _raise_gcs_error(s.url, parse_error_code(self.query("ERR?", t_open)))
             self._desync = False
             self._err_pending = 0
             self.is_open = True
