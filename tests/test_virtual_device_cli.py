@@ -128,6 +128,16 @@ def test_daq_self_check_runs_for_its_duration() -> None:
     assert "daq self-check:" in err and "ticks" in err
 
 
+def test_sigterm_stops_a_device_cleanly() -> None:
+    import signal
+
+    proc, _ = _start("daq", "--rig", str(CONFIGS / "rig-pci1716.toml"))
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130 and "daq self-check:" in err and "Traceback" not in err
+
+
 # ------------------------------------------------------------------------------- bad arguments
 @pytest.mark.parametrize(
     ("args", "needle"),
