@@ -12,10 +12,17 @@ import json
 import math
 import sys
 from collections.abc import Callable, Sequence
-from typing import Any, NoReturn
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, NoReturn
 
 from rtloop import __version__
 from rtloop.errors import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_OK, BadInputError, RtloopError
+
+if TYPE_CHECKING:
+    from drivers.base import Driver
+    from rtloop.config import Rig
+    from rtloop.control.base import Controller
+    from rtloop.runtime.clock import Clock
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -109,8 +116,132 @@ def _add_config(sub: Any) -> None:
     s.set_defaults(handler=_cmd_config_schema)
 
 
+# =========================================================================================== run
+def _positive_seconds(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds > 0, got {text!r}") from None
+    if not v > 0 or not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a number of seconds > 0, got {text!r}")
+    return v
+
+
+def _build_clock(rig: Rig) -> Clock:
+    from rtloop.runtime.clock import make_clock
+
+    loop = rig.config.loop
+    return make_clock(loop.clock, loop.spin_s, loop.min_sleep_s)
+
+
+def _build_driver(rig: Rig, clock: Clock) -> Driver:
+    """The driver the rig file names, on the loop's clock."""
+    from drivers.base import DriverContext
+    from drivers.registry import driver_class
+
+    cls = driver_class(rig.config.driver.kind)  # load_rig has checked that the kind exists
+    ctx = DriverContext(
+        now=clock.now_s, base_dir=rig.base_dir, plant=rig.config.plant, seed=rig.config.plant.seed
+    )
+    return cls(rig.driver_settings, ctx)
+
+
+def _build_controller(rig: Rig) -> Controller:
+    """The controller ``[controller] kind`` names (the lead wires each kind here as it lands)."""
+    kind = rig.config.controller.kind
+    available: dict[str, Callable[[Rig], Controller]] = {}
+    if kind not in available:
+        raise BadInputError(
+            str(rig.path) if rig.path is not None else "<defaults>",
+            "controller.kind",
+            f"controller {kind!r} is not available in this build yet"
+            + (f" (available: {', '.join(sorted(available))})" if available else ""),
+        )
+    return available[kind](rig)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from rtloop.config import load_rig, resolve_path
+    from rtloop.runtime.daemon import Daemon, summary_text
+
+    overrides = list(args.overrides)
+    if args.duration is not None:
+        overrides.append(f"loop.duration_s={args.duration!r}")
+    rig = load_rig(args.rig, overrides)
+    record: Path | None = None
+    if args.record is not None:
+        record = Path(args.record)  # on the command line: relative to the working directory
+    elif rig.config.telemetry.record:
+        record = resolve_path(rig.base_dir, rig.config.telemetry.record)  # in the rig file: to the file
+    clock = _build_clock(rig)
+    driver = _build_driver(rig, clock)
+    controller = _build_controller(rig)
+    summary, code = Daemon(rig, driver, controller, clock, record_path=record).run()
+    emit(args, summary, summary_text(summary))
+    return code
+
+
+def _add_run(sub: Any) -> None:
+    p = sub.add_parser("run", help="run a rig: the fixed-rate loop with safety supervisor and recording")
+    p.add_argument("rig", help="rig file (TOML)")
+    p.add_argument(
+        "--duration", type=_positive_seconds, metavar="S", help="run length (s), overrides loop.duration_s"
+    )
+    p.add_argument("--record", metavar="PATH", help="native recording to write (overrides telemetry.record)")
+    _add_set(p)
+    _add_json(p)
+    p.set_defaults(handler=_cmd_run)
+
+
+# =========================================================================================== export, report
+def _cmd_export(args: argparse.Namespace) -> int:
+    from rtloop.telemetry.export import export_csv, export_npz
+    from rtloop.telemetry.recording import read_recording
+
+    rec = read_recording(args.recording)
+    if args.csv:
+        n, out, fmt = export_csv(rec, args.csv), args.csv, "csv"
+    else:
+        n, out, fmt = export_npz(rec, args.npz), args.npz, "npz"
+    result = {"recording": args.recording, "out": out, "format": fmt, "ticks": n, "torn": rec.torn}
+    text = f"{args.recording}: {n} ticks → {out}" + (f" (torn tail: {rec.torn_detail})" if rec.torn else "")
+    emit(args, result, text)
+    return EXIT_OK
+
+
+def _add_export(sub: Any) -> None:
+    p = sub.add_parser("export", help="convert a native recording to CSV or NPZ")
+    p.add_argument("recording", help="native recording (.rtrec)")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--csv", metavar="OUT", help="write CSV (header row, one row per tick)")
+    g.add_argument(
+        "--npz", metavar="OUT", help="write NPZ (one array per column, header and summary as JSON)"
+    )
+    _add_json(p)
+    p.set_defaults(handler=_cmd_export)
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from rtloop.telemetry.recording import read_recording
+    from rtloop.telemetry.report import write_report
+
+    rec = read_recording(args.recording)
+    files = write_report(rec, args.out)
+    result = {"recording": args.recording, "out": args.out, "files": [str(f) for f in files]}
+    emit(args, result, f"{args.recording}: report in {args.out} ({len(files)} files, open index.html)")
+    return EXIT_OK
+
+
+def _add_report(sub: Any) -> None:
+    p = sub.add_parser("report", help="plots and a one-page HTML summary of a recording")
+    p.add_argument("recording", help="native recording (.rtrec)")
+    p.add_argument("--out", required=True, metavar="DIR", help="folder for the PNG plots and index.html")
+    _add_json(p)
+    p.set_defaults(handler=_cmd_report)
+
+
 # =========================================================================================== main
-COMMANDS: list[Callable[[Any], None]] = [_add_config]
+COMMANDS: list[Callable[[Any], None]] = [_add_config, _add_run, _add_export, _add_report]
 
 
 def build_parser() -> argparse.ArgumentParser:

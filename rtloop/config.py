@@ -45,6 +45,13 @@ class LoopConfig(Section):
         "realtime", description="realtime: monotonic clock; virtual: jumps to each deadline (tests)"
     )
     spin_s: float = Field(2e-4, ge=0.0, description="the last part of each period is spun, not slept (s)")
+    min_sleep_s: float = Field(
+        1e-5,
+        ge=0.0,
+        le=0.1,
+        description="every tick really sleeps at least this long, even when late, so a SCHED_FIFO loop "
+        "never starves the kernel (s)",
+    )
     overrun_policy: Literal["skip", "catch_up"] = Field(
         "skip", description="skip: next deadline after now; catch_up: run the missed ticks at once"
     )
@@ -102,9 +109,18 @@ class SafetyConfig(Section):
 class TelemetryConfig(Section):
     """Recording of every tick."""
 
-    record: str | None = Field(None, description="native recording path; none records nothing")
-    block_s: float = Field(0.1, gt=0.0, le=10.0, description="one recorded block spans this long (s)")
-    ring_blocks: int = Field(32, ge=2, description="blocks the ring holds before the loop must wait")
+    record: str | None = Field(
+        None, description="native recording path (relative to the rig file); none records nothing"
+    )
+    block_s: float = Field(
+        0.1,
+        gt=0.0,
+        le=10.0,
+        description="one recorded block spans this long (s); a kill -9 loses at most one",
+    )
+    ring_blocks: int = Field(
+        32, ge=2, description="blocks the ring holds; a writer this far behind drops ticks and faults the run"
+    )
 
 
 # --------------------------------------------------------------------------------------------- reference

@@ -1,0 +1,444 @@
+"""``rtloop run``: one run of a rig, from arming the supervisor to the summary.
+
+Order of a run: the recording is created (a bad path is bad input, before any hardware is touched); the
+status thread starts; the driver opens and goes to its safe state; the controller is reset; the
+supervisor arms; the real-time settings are applied to this (the loop's) thread; the loop runs; then,
+whatever happened, the settings are undone, the driver is put in its safe state and closed, the ring is
+drained into the recording and the summary frame is appended.
+
+SIGINT and SIGTERM ramp the output down over ``safety.ramp_s`` and end the run (exit 130); a second
+signal skips the ramp and puts the driver in its safe state at once. A fault ends the run the same way
+(exit 3). The live status is one line a second on stderr (the log of supervisor transitions too) and,
+when ``loop.status_file`` is set, a JSON file of the same figures rewritten atomically with mode 0600.
+No network listener is opened.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any, TextIO
+
+from drivers.base import Driver, DriverError
+from rtloop import __version__
+from rtloop.config import Rig
+from rtloop.control.base import Controller
+from rtloop.errors import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK
+from rtloop.runtime.clock import Clock
+from rtloop.runtime.jitter import JitterMonitor
+from rtloop.runtime.loop import FixedRateLoop, LoopResult, StopRequest
+from rtloop.runtime.rt import RealtimeSettings
+from rtloop.runtime.safety import Fault, Supervisor, Transition
+from rtloop.signals import Waveform
+from rtloop.telemetry.recorder import Recorder
+
+
+def _plain(obj: Any) -> Any:
+    """``obj`` as plain JSON-able types (TOML dates become strings), for headers and summaries."""
+    return json.loads(json.dumps(obj, default=str))
+
+
+def write_status_file(path: Path, status: dict[str, Any]) -> None:
+    """Replace ``path`` atomically with ``status`` as JSON, readable by the owner only (0600)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    text = json.dumps(status, allow_nan=False, default=str).encode()
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    try:
+        os.fchmod(fd, 0o600)
+        os.write(fd, text + b"\n")
+    finally:
+        os.close(fd)
+    os.replace(tmp, path)
+
+
+class StatusReporter:
+    """The live status: a thread that prints supervisor transitions as they come and one status line per
+    ``interval_s`` on ``stream``, and rewrites the status file. All of it off the tick."""
+
+    def __init__(
+        self,
+        snapshot: Callable[[], dict[str, Any]],
+        interval_s: float,
+        stream: TextIO | None,
+        status_file: Path | None,
+    ) -> None:
+        self.snapshot = snapshot
+        self.interval_s = float(interval_s)
+        self.stream = stream
+        self.status_file = status_file
+        self.events: queue.SimpleQueue[str] = queue.SimpleQueue()
+        self.file_error: str | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="rtloop-status", daemon=True)
+
+    def post(self, line: str) -> None:
+        """Queue one log line (called from the loop thread on a rare event)."""
+        self.events.put(line)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _say(self, line: str) -> None:
+        if self.stream is not None:
+            with contextlib.suppress(OSError, ValueError):
+                self.stream.write(f"rtloop: {line}\n")
+                self.stream.flush()
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                line = self.events.get_nowait()
+            except queue.Empty:
+                return
+            self._say(line)
+
+    def _report(self, final: bool = False) -> None:
+        snap = self.snapshot()
+        if not final:
+            self._say(status_line(snap))
+        if self.status_file is not None:
+            try:
+                write_status_file(self.status_file, _json_safe(snap))
+            except OSError as exc:
+                if self.file_error is None:
+                    self.file_error = (
+                        f"cannot write the status file {self.status_file} ({exc.strerror or exc})"
+                    )
+                    self._say(f"warning: {self.file_error}")
+
+    def _run(self) -> None:
+        next_t = time.monotonic() + self.interval_s
+        while not self._stop.wait(min(0.05, self.interval_s)):
+            self._drain()
+            if time.monotonic() >= next_t:
+                next_t += self.interval_s
+                self._report()
+
+    def stop(self) -> None:
+        """Stop the thread, print what is still queued, write the final status file."""
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join()
+        self._drain()
+        self._report(final=True)
+
+
+def _json_safe(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def status_line(s: dict[str, Any]) -> str:
+    """The one-line live status for people."""
+
+    def us(d: dict[str, float]) -> str:
+        v = d.get("p99", math.nan)
+        return "-" if v != v else f"{v:.1f}"
+
+    return (
+        f"t {s['t_s']:.1f} s | {s['state']} | ticks {s['ticks']} | x {s['x_um']:.3f} µm | u {s['u_v']:.2f} V"
+        f" | latency p99 {us(s['latency_us'])} µs | compute p99 {us(s['compute_us'])} µs"
+        f" | overruns {s['overruns']}" + (f" | faults {','.join(s['faults'])}" if s["faults"] else "")
+    )
+
+
+@contextlib.contextmanager
+def _signals(stop: StopRequest) -> Iterator[None]:
+    """SIGINT and SIGTERM set ``stop`` (main thread only; elsewhere signals are left alone)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: object) -> None:
+        stop.request(f"signal {signal.Signals(signum).name}", signum)
+
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def recording_header(rig: Rig, clock: Clock, controller_kind: str) -> dict[str, Any]:
+    """The header frame of a run's recording: the rig tree after ``--set``, its path, the model file."""
+    cfg = rig.config
+    model: Any = None
+    if cfg.controller.model:
+        try:
+            model = json.loads(rig.resolve(cfg.controller.model).read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            model = None  # the controller has validated (or refused) it; the header only mirrors it
+    return {
+        "rig": _plain(rig.raw),
+        "rig_path": str(rig.path) if rig.path is not None else None,
+        "model": _plain(model),
+        "period_s": cfg.loop.period_s,
+        "meta": {
+            "rtloop": __version__,
+            "clock": "virtual" if clock.virtual else "realtime",
+            "driver": cfg.driver.kind,
+            "controller": controller_kind,
+            "started_unix_s": time.time(),
+        },
+    }
+
+
+class Daemon:
+    """One run of a rig; :meth:`run` returns ``(summary, exit status)``.
+
+    ``stream`` takes the live status and the log (stderr; None: silent). ``record_path`` overrides
+    ``telemetry.record``; ``install_signals`` is False when the caller handles signals itself.
+    """
+
+    def __init__(
+        self,
+        rig: Rig,
+        driver: Driver,
+        controller: Controller,
+        clock: Clock,
+        *,
+        record_path: Path | None = None,
+        stream: TextIO | None = sys.stderr,
+        install_signals: bool = True,
+        status_file: Path | None = None,
+    ) -> None:
+        self.rig = rig
+        self.cfg = rig.config
+        self.driver = driver
+        self.controller = controller
+        self.clock = clock
+        self.record_path = record_path
+        self.stream = stream
+        self.install_signals = install_signals
+        loop = self.cfg.loop
+        if status_file is None and loop.status_file:
+            status_file = rig.resolve(loop.status_file)
+        self.status_file = status_file
+        self.stop = StopRequest()
+        self.jitter = JitterMonitor()
+        self.warnings: list[str] = []
+        self.supervisor: Supervisor | None = None
+        self.recorder: Recorder | None = None
+        self.result = LoopResult()
+        self.realtime: dict[str, Any] = {}
+        self.reporter = StatusReporter(self._snapshot, loop.status_interval_s, stream, status_file)
+
+    # ------------------------------------------------------------------------------------ status
+    def _snapshot(self) -> dict[str, Any]:
+        sup = self.supervisor
+        m = self.driver.measurement
+        return {
+            "pid": os.getpid(),
+            "t_s": self.clock.now_s(),
+            "state": sup.state_name if sup is not None else "idle",
+            "ticks": self.jitter.ticks,
+            "x_um": float(m.x_um),
+            "f_n": float(m.f_n),
+            "u_v": sup.u_v if sup is not None else math.nan,
+            "latency_us": self.jitter.channel("latency"),
+            "compute_us": self.jitter.channel("compute"),
+            "overruns": self.jitter.overruns,
+            "faults": [f.kind for f in sup.faults] if sup is not None else [],
+            "record": str(self.record_path) if self.record_path is not None else None,
+        }
+
+    def _on_transition(self, tr: Transition) -> None:
+        self.reporter.post(tr.line())
+
+    def _warn(self, text: str) -> None:
+        self.warnings.append(text)
+        self.reporter.post(f"warning: {text}")
+
+    # ------------------------------------------------------------------------------------ the run
+    def run(self) -> tuple[dict[str, Any], int]:
+        """Run the rig; the summary (the same object ``--json`` prints) and the exit status."""
+        cfg = self.cfg
+        loop_cfg = cfg.loop
+        reference = cfg.reference.build(self.rig.base_dir)
+        if self.record_path is not None:
+            header = recording_header(self.rig, self.clock, cfg.controller.kind)
+            block_ticks = max(1, round(cfg.telemetry.block_s / loop_cfg.period_s))
+            self.recorder = Recorder(self.record_path, header, block_ticks, cfg.telemetry.ring_blocks)
+            self.recorder.start()  # a bad path is bad input, found before the hardware is touched
+        self.reporter.start()
+        open_fault: Fault | None = None
+        signals = _signals(self.stop) if self.install_signals else contextlib.nullcontext()
+        try:
+            with signals:
+                try:
+                    self.driver.open()
+                except DriverError as exc:
+                    open_fault = Fault(0.0, "driver_error", f"open: {type(exc).__name__}: {exc}")
+                if open_fault is None:
+                    try:
+                        self._run_open(reference)
+                    finally:
+                        self.driver.safe_state(
+                            self.supervisor.safe_v if self.supervisor else cfg.safety.safe_v
+                        )
+                        self.driver.close()
+        finally:
+            summary = self._summary(open_fault)
+            if self.recorder is not None:
+                self.recorder.close(_plain_summary(summary))
+                if self.recorder.error is not None and not any(
+                    f["kind"] == "recorder" for f in summary["faults"]
+                ):
+                    summary["warnings"].append(self.recorder.error)
+            self.reporter.stop()
+        return summary, self._exit_code(summary)
+
+    def _run_open(self, reference: Waveform) -> None:
+        cfg, loop_cfg = self.cfg, self.cfg.loop
+        self.supervisor = Supervisor(
+            cfg.safety, loop_cfg.period_s, self.driver.limits, on_transition=self._on_transition
+        )
+        self.driver.safe_state(self.supervisor.safe_v)
+        self.controller.reset()
+        self.supervisor.warm_up()
+        self.jitter.warm_up()
+        if self.recorder is not None:
+            self.recorder.ring.warm_up()
+        self.supervisor.arm()
+        loop = FixedRateLoop(
+            clock=self.clock,
+            driver=self.driver,
+            controller=self.controller,
+            reference=reference,
+            supervisor=self.supervisor,
+            jitter=self.jitter,
+            period_s=loop_cfg.period_s,
+            duration_s=loop_cfg.duration_s,
+            recorder=self.recorder,
+            overrun_policy=loop_cfg.overrun_policy,
+            max_consecutive_overruns=loop_cfg.max_consecutive_overruns,
+            stop=self.stop,
+        )
+        realtime = not self.clock.virtual
+        rt = RealtimeSettings(
+            sched_fifo_priority=loop_cfg.sched_fifo_priority if realtime else 0,
+            cpu_affinity=loop_cfg.cpu_affinity if realtime else [],
+            mlockall=loop_cfg.mlockall if realtime else False,
+            gc_freeze=loop_cfg.gc_freeze,
+            timer_slack=realtime,
+            switch_interval_s=None if not realtime else RealtimeSettings().switch_interval_s,
+        )
+        if not realtime and (loop_cfg.sched_fifo_priority or loop_cfg.cpu_affinity or loop_cfg.mlockall):
+            self._warn(
+                "real-time settings (sched_fifo_priority, cpu_affinity, mlockall) "
+                "ignored on the virtual clock"
+            )
+        try:
+            for w in rt.apply():
+                self._warn(w)
+            self.realtime = dict(rt.applied)
+            self.clock.start()
+            self.result = loop.run()
+        finally:
+            rt.restore()
+        self.supervisor.finish(self.clock.now_s())
+
+    # ------------------------------------------------------------------------------------ results
+    def _summary(self, open_fault: Fault | None) -> dict[str, Any]:
+        cfg, res, sup = self.cfg, self.result, self.supervisor
+        faults = [f.as_dict() for f in (sup.faults if sup is not None else [])]
+        if open_fault is not None:
+            faults.append(open_fault.as_dict())
+        n = res.tracking_n
+        jit = self.jitter.summary()
+        if self.stop.requested and not faults:
+            outcome = "interrupted"
+        elif faults:
+            outcome = "fault"
+        else:
+            outcome = "ok"
+        rec = self.recorder
+        return {
+            "ok": outcome == "ok",
+            "outcome": outcome,
+            "rig": str(self.rig.path) if self.rig.path is not None else None,
+            "name": cfg.name,
+            "driver": cfg.driver.kind,
+            "controller": cfg.controller.kind,
+            "clock": "virtual" if self.clock.virtual else "realtime",
+            "ticks": res.ticks,
+            "period_s": cfg.loop.period_s,
+            "run_s": res.t_end_s,
+            "latency_us": jit["latency_us"],
+            "period_error_us": jit["period_error_us"],
+            "compute_us": jit["compute_us"],
+            "overruns": jit["overruns"],
+            "skipped_ticks": res.skipped,
+            "faults": faults,
+            "tracking": {
+                "rmse_um": math.sqrt(res.tracking_sum_sq / n) if n else math.nan,
+                "mean_abs_um": res.tracking_sum_abs / n if n else math.nan,
+                "n_samples": n,
+            },
+            "record": str(self.record_path) if self.record_path is not None else None,
+            "recorded_ticks": rec.ring.ticks if rec is not None else 0,
+            "dropped_ticks": rec.ring.dropped_ticks if rec is not None else 0,
+            "stop": {"by": self.stop.why if self.stop.requested else res.ended_by, "t_s": res.stop_t_s},
+            "final_u_v": sup.u_v if sup is not None else None,
+            "realtime": self.realtime,
+            "warnings": list(self.warnings),
+            "transitions": [
+                {"t_s": t.t_s, "from": t.old, "to": t.new, "why": t.why}
+                for t in (sup.transitions if sup is not None else [])
+            ],
+        }
+
+    def _exit_code(self, summary: dict[str, Any]) -> int:
+        if summary["faults"]:
+            return EXIT_FAULT
+        if self.stop.requested:
+            return EXIT_INTERRUPTED
+        return EXIT_OK
+
+
+def _plain_summary(summary: dict[str, Any]) -> dict[str, Any]:
+    """The summary as the recording stores it (msgpack: plain types; nan stays nan)."""
+    return json.loads(json.dumps(summary, default=str))
+
+
+def summary_text(summary: dict[str, Any]) -> str:
+    """The summary for people: a few lines."""
+
+    def fig(d: dict[str, Any]) -> str:
+        def f(v: Any) -> str:
+            return "-" if v is None or (isinstance(v, float) and v != v) else f"{v:.1f}"
+
+        return f"p50 {f(d['p50'])}  p99 {f(d['p99'])}  p99.9 {f(d['p999'])}  max {f(d['max'])} µs"
+
+    tr = summary["tracking"]
+    rmse = tr["rmse_um"]
+    lines = [
+        f"{summary['rig'] or 'rig'}: {summary['outcome']} — {summary['ticks']} ticks at "
+        f"{summary['period_s']:g} s ({summary['clock']} clock), {summary['overruns']} overruns",
+        f"  latency  {fig(summary['latency_us'])}",
+        f"  compute  {fig(summary['compute_us'])}",
+        "  tracking rmse "
+        + ("-" if rmse is None or rmse != rmse else f"{rmse:.4g} µm, mean |e| {tr['mean_abs_um']:.4g} µm"),
+    ]
+    for f in summary["faults"]:
+        lines.append(f"  fault {f['kind']} at t = {f['t_s']:.6f} s: {f['detail']}")
+    for w in summary["warnings"]:
+        lines.append(f"  warning: {w}")
+    if summary["record"]:
+        lines.append(f"  recorded {summary['recorded_ticks']} ticks to {summary['record']}")
+    return "\n".join(lines)

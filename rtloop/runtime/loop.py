@@ -1,0 +1,251 @@
+"""The fixed-rate loop (DESIGN, "One tick"). The loop owns time.
+
+Each tick, at an absolute deadline ``k · period`` on the loop's clock::
+
+    clock wakes ─► driver.read() ─► controller.step(ref, measurement) ─► supervisor.filter(...)
+                ─► driver.write(u_v) ─► recorder.append(tick) ─► jitter.observe(latency, period error,
+                   compute, overrun)
+
+Times: ``t_s`` of a tick is its wake time (s since the clock started): the reference is evaluated and the
+tick recorded at the instant the sample was really taken. The compute time of a tick is the controller,
+the reference, the supervisor and the recorder (``time.perf_counter_ns``, so virtual runs measure real
+compute too); the driver's read and write are excluded (on the simulated rig they step the plant).
+
+Overruns: a tick overruns when it ends after the next deadline. ``skip`` moves the next deadline to the
+first one after now (the missed ones are not run and the next tick is flagged ``late``); ``catch_up``
+runs the missed ticks back to back. After ``max_consecutive_overruns`` overruns in a row (0: never) the
+supervisor faults with ``overrun``.
+
+The run ends when the supervisor has ramped the output to its safe value after a stop (the duration is
+over, or :class:`StopRequest` was set by a signal) or after a fault. The hot path allocates nothing: every
+buffer is preallocated, every per-sample computation is one numba call per component.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+from drivers.base import Driver, DriverError, DriverTimeout
+from rtloop.control.base import Controller
+from rtloop.runtime.clock import Clock
+from rtloop.runtime.jitter import JitterMonitor
+from rtloop.runtime.safety import ARMED, FAULT, RUNNING, STOPPED, Supervisor
+from rtloop.signals import Waveform
+from rtloop.telemetry.recorder import FLAG_LATE, FLAG_OVERRUN, STATUS_SHIFT, Recorder
+
+
+@dataclass
+class StopRequest:
+    """Set from a signal handler (or another thread): the loop ramps down and ends."""
+
+    requested: bool = False
+    why: str = ""
+    signum: int = 0
+    count: int = 0
+
+    def request(self, why: str, signum: int = 0) -> None:
+        self.requested = True
+        self.why = why
+        self.signum = signum
+        self.count += 1
+
+
+@dataclass
+class LoopResult:
+    """What the loop did: ticks run, deadlines skipped, why it ended, when (s)."""
+
+    ticks: int = 0
+    skipped: int = 0
+    ended_by: str = ""
+    t_end_s: float = 0.0
+    stop_t_s: float | None = None
+    tracking_n: int = 0
+    tracking_sum_sq: float = 0.0
+    tracking_sum_abs: float = 0.0
+    notes: list[str] = field(default_factory=list)
+
+
+class FixedRateLoop:
+    """One run of the loop over a driver, a controller and a reference, under a supervisor."""
+
+    def __init__(
+        self,
+        *,
+        clock: Clock,
+        driver: Driver,
+        controller: Controller,
+        reference: Waveform,
+        supervisor: Supervisor,
+        jitter: JitterMonitor,
+        period_s: float,
+        duration_s: float | None,
+        recorder: Recorder | None = None,
+        overrun_policy: str = "skip",
+        max_consecutive_overruns: int = 20,
+        stop: StopRequest | None = None,
+    ) -> None:
+        if overrun_policy not in ("skip", "catch_up"):
+            raise ValueError(f"overrun_policy must be skip or catch_up, got {overrun_policy!r}")
+        self.clock = clock
+        self.driver = driver
+        self.controller = controller
+        self.reference = reference
+        self.supervisor = supervisor
+        self.jitter = jitter
+        self.period_ns = round(period_s * 1e9)
+        if self.period_ns <= 0:
+            raise ValueError("period_s must be > 0")
+        self.duration_ns = None if duration_s is None else round(duration_s * 1e9)
+        self.recorder = recorder
+        self.skip = overrun_policy == "skip"
+        self.max_consecutive_overruns = int(max_consecutive_overruns)
+        self.stop = stop or StopRequest()
+        self.result = LoopResult()
+
+    def run(self, max_ticks: int | None = None) -> LoopResult:
+        """Run until the supervisor is stopped (or ``max_ticks`` ticks, for measurements)."""
+        clock, driver, ctrl, sup, jit = self.clock, self.driver, self.controller, self.supervisor, self.jitter
+        ref_value = self.reference.value
+        st = sup.st
+        sup_filter = sup.filter
+        rec = self.recorder
+        append = rec.append if rec is not None else None
+        perf = time.perf_counter_ns
+        period = self.period_ns
+        duration = self.duration_ns
+        skip = self.skip
+        max_over = self.max_consecutive_overruns
+        stop = self.stop
+        res = self.result
+        measurement = driver.measurement
+        nan = float("nan")
+
+        ticks = 0
+        skipped = 0
+        consecutive = 0
+        deadline = 0
+        prev_wake = 0
+        prev_compute_us = 0.0
+        prev_flags = 0
+        late = 0
+        stopping = False
+        n_track = 0
+        sum_sq = 0.0
+        sum_abs = 0.0
+        ended_by = "stopped"
+        tick_ns = 0
+        latency = 0
+        while True:
+            wake = clock.wait_until(deadline)
+            latency = wake - deadline
+            t_s = wake * 1e-9
+            # ---- read
+            sample_ok = True
+            try:
+                m = driver.read()
+            except DriverTimeout:
+                m = measurement  # the previous sample, flagged: the supervisor holds and counts
+                sample_ok = False
+            except DriverError as exc:
+                sup.trip("driver_error", t_s, f"read: {type(exc).__name__}: {exc}")
+                ended_by = "driver_error"
+                break
+            t0 = perf()
+            # ---- controller and supervisor
+            ref = ref_value(t_s)
+            u_raw = nan
+            state = st[0]
+            if sample_ok and state in (RUNNING, ARMED):
+                try:
+                    u_raw = ctrl.step(ref, m)
+                except Exception as exc:  # a failing controller must not leave the voltage on: fault
+                    sup.trip("controller_error", t_s, f"{type(exc).__name__}: {exc}")
+                    u_raw = nan
+            u = sup_filter(u_raw, m.x_um, m.status, t_s, sample_ok)
+            t1 = perf()
+            # ---- write
+            try:
+                driver.write(u)
+            except DriverError as exc:
+                sup.trip("driver_error", t_s, f"write: {type(exc).__name__}: {exc}")
+                ended_by = "driver_error"
+                break
+            t2 = perf()
+            # ---- record
+            x = m.x_um
+            state = st[0]
+            if state == RUNNING and sample_ok:
+                d = x - ref
+                if d == d:
+                    n_track += 1
+                    sum_sq += d * d
+                    sum_abs += d if d >= 0.0 else -d
+            flags = sup.flags + (m.status << STATUS_SHIFT) + late
+            if append is not None:
+                append(
+                    prev_compute_us, prev_flags, t_s, ref, x, m.f_n, u_raw, u,
+                    ctrl.x_m_um, ctrl.e_um, latency * 1e-3, flags,
+                )  # fmt: skip
+            t3 = perf()
+            compute = (t1 - t0) + (t3 - t2)
+            ticks += 1
+            # ---- next deadline, overruns
+            deadline += period
+            end = clock.now_ns()
+            overrun = end > deadline
+            late = 0
+            if overrun:
+                consecutive += 1
+                tick_ns = end - wake
+                if skip:
+                    missed = (end - deadline) // period + 1
+                    deadline += missed * period
+                    skipped += missed
+                    late = FLAG_LATE
+                if max_over and consecutive >= max_over and state == RUNNING:
+                    sup.trip(
+                        "overrun",
+                        t_s,
+                        f"{consecutive} overruns in a row (the last tick took {tick_ns * 1e-3:.1f} µs, "
+                        f"period {period * 1e-3:.1f} µs)",
+                    )
+            else:
+                consecutive = 0
+            jit.observe(latency, (wake - prev_wake - period) if ticks > 1 else 0, compute, overrun)
+            prev_compute_us = compute * 1e-3
+            prev_flags = FLAG_OVERRUN if overrun else 0
+            prev_wake = wake
+            if rec is not None and rec.error is not None and state == RUNNING:
+                sup.trip("recorder", t_s, rec.error)
+            # ---- end of run
+            state = st[0]
+            if state == STOPPED:
+                break
+            if not stopping and (stop.requested or (duration is not None and deadline >= duration)):
+                stopping = True
+                res.stop_t_s = t_s
+                sup.stop(t_s, stop.why if stop.requested else "end of the run")
+                if rec is not None:
+                    rec.flush(prev_compute_us, prev_flags)
+                    prev_compute_us, prev_flags = 0.0, 0
+            if state == FAULT and not stopping:
+                stopping = True
+                res.stop_t_s = t_s
+                if rec is not None:
+                    rec.flush(prev_compute_us, prev_flags)
+                    prev_compute_us, prev_flags = 0.0, 0
+            if stop.count > 1:  # a second signal: no ramp, safe state now
+                ended_by = "second_signal"
+                break
+            if max_ticks is not None and ticks >= max_ticks:
+                ended_by = "max_ticks"
+                break
+        res.ticks = ticks
+        res.skipped = skipped
+        res.ended_by = ended_by
+        res.t_end_s = clock.now_s()
+        res.tracking_n, res.tracking_sum_sq, res.tracking_sum_abs = n_track, sum_sq, sum_abs
+        if rec is not None:
+            rec.flush(prev_compute_us, prev_flags)
+        return res

@@ -1,0 +1,184 @@
+"""``rtloop report``: plots of a recording and a one-page HTML summary.
+
+PNG files in the output folder: ``tracking.png`` (reference, measured x, reference-model x_m over time),
+``error.png`` (x − reference and the controller's e = x − x_m), ``voltage.png`` (controller output and
+what the driver got), ``hysteresis.png`` (the loop x against u), ``latency.png`` (histograms of wake
+latency and compute time per tick), and ``index.html`` that shows them under a table of the run summary.
+matplotlib comes with the ``plot`` extra and is imported only here.
+"""
+
+from __future__ import annotations
+
+import html
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rtloop.errors import BadInputError, RtloopError
+from rtloop.telemetry.recording import Recording
+
+PLOTS = ("tracking", "error", "voltage", "hysteresis", "latency")
+
+
+class MissingExtra(RtloopError):
+    """An optional dependency that this command needs is not installed (exit 2, one line)."""
+
+    exit_code = 2
+
+
+def _pyplot() -> Any:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise MissingExtra(
+            "rtloop report needs matplotlib: install the plot extra (pip install 'rtloop[plot]')"
+        ) from None
+    return plt
+
+
+def _fmt(v: Any, unit: str = "") -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "–"
+    if isinstance(v, float):
+        return f"{v:.4g}{unit}"
+    return f"{v}{unit}"
+
+
+def summary_rows(rec: Recording) -> list[tuple[str, str]]:
+    """(label, value) rows of the report's table: from the summary frame when there is one, else from
+    the columns (a recording cut short by a crash has no summary)."""
+    s = rec.summary or {}
+    cols = rec.columns
+    rows: list[tuple[str, str]] = [("recording", rec.path), ("ticks recorded", str(rec.n_ticks))]
+    if rec.torn:
+        rows.append(("torn tail", rec.torn_detail))
+    period = rec.header.get("period_s")
+    rows.append(("period", _fmt(period, " s")))
+    meta = rec.header.get("meta", {})
+    for key in ("driver", "controller", "clock"):
+        if key in meta:
+            rows.append((key, str(meta[key])))
+    if s:
+        rows.append(("outcome", str(s.get("outcome", ""))))
+        for ch in ("latency_us", "compute_us"):
+            d = s.get(ch) or {}
+            rows.append(
+                (
+                    ch.replace("_us", " (µs)"),
+                    " / ".join(f"{k} {_fmt(d.get(k))}" for k in ("p50", "p99", "p999", "max")),
+                )
+            )
+        rows.append(("overruns", str(s.get("overruns", ""))))
+        tr = s.get("tracking") or {}
+        rows.append(("tracking RMSE", _fmt(tr.get("rmse_um"), " µm")))
+        rows.append(("tracking mean |e|", _fmt(tr.get("mean_abs_um"), " µm")))
+        for f in s.get("faults") or []:
+            rows.append((f"fault {f.get('kind')}", f"t = {_fmt(f.get('t_s'), ' s')}: {f.get('detail', '')}"))
+        for w in s.get("warnings") or []:
+            rows.append(("warning", str(w)))
+    elif rec.n_ticks:
+        e = cols["x_um"] - cols["ref_um"]
+        e = e[np.isfinite(e)]
+        rows.append(("outcome", "no summary frame (the run did not end cleanly)"))
+        if e.size:
+            rows.append(("tracking RMSE", _fmt(float(np.sqrt(np.mean(e * e))), " µm")))
+        lat = cols["latency_us"]
+        rows.append(
+            ("latency (µs)", f"p50 {_fmt(float(np.percentile(lat, 50)))} / max {_fmt(float(lat.max()))}")
+        )
+    return rows
+
+
+def write_report(rec: Recording, out_dir: str | Path) -> list[Path]:
+    """Write the plots and ``index.html`` into ``out_dir``; returns the files written."""
+    plt = _pyplot()
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise BadInputError(
+            str(out), None, f"cannot create the report folder ({exc.strerror or exc})"
+        ) from None
+    if rec.n_ticks == 0:
+        raise BadInputError(rec.path, None, "the recording holds no ticks to plot")
+    c = rec.columns
+    t = c["t_s"]
+    files: list[Path] = []
+
+    def save(fig: Any, name: str) -> None:
+        p = out / f"{name}.png"
+        fig.tight_layout()
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        files.append(p)
+
+    fig, ax = plt.subplots(figsize=(9, 3.6))
+    ax.plot(t, c["ref_um"], label="reference", lw=1.0)
+    ax.plot(t, c["x_um"], label="measured x", lw=1.0)
+    ax.plot(t, c["xm_um"], label="reference model x_m", lw=0.8, ls="--")
+    ax.set(xlabel="t (s)", ylabel="displacement (µm)", title="Tracking")
+    ax.legend(loc="upper right", fontsize=8)
+    save(fig, "tracking")
+
+    fig, ax = plt.subplots(figsize=(9, 3.2))
+    ax.plot(t, c["x_um"] - c["ref_um"], label="x − reference", lw=0.8)
+    ax.plot(t, c["e_um"], label="e = x − x_m", lw=0.8)
+    ax.set(xlabel="t (s)", ylabel="error (µm)", title="Tracking error")
+    ax.legend(loc="upper right", fontsize=8)
+    save(fig, "error")
+
+    fig, ax = plt.subplots(figsize=(9, 3.2))
+    ax.plot(t, c["u_raw_v"], label="controller u_raw", lw=0.8)
+    ax.plot(t, c["u_v"], label="to the driver u", lw=1.0)
+    ax.set(xlabel="t (s)", ylabel="voltage (V)", title="Voltage")
+    ax.legend(loc="upper right", fontsize=8)
+    save(fig, "voltage")
+
+    fig, ax = plt.subplots(figsize=(5, 4.5))
+    ax.plot(c["u_v"], c["x_um"], lw=0.6)
+    ax.set(xlabel="u (V)", ylabel="x (µm)", title="Hysteresis loop")
+    save(fig, "hysteresis")
+
+    fig, ax = plt.subplots(figsize=(9, 3.2))
+    for name, label in (("latency_us", "wake latency"), ("compute_us", "compute")):
+        v = c[name][np.isfinite(c[name])]
+        if v.size:
+            hi = max(float(v.max()), 1e-3)
+            bins = np.linspace(0.0, hi, 120)
+            ax.hist(v, bins=bins, alpha=0.6, label=label, log=True)
+    ax.set(xlabel="µs", ylabel="ticks", title="Per-tick latency and compute time")
+    ax.legend(loc="upper right", fontsize=8)
+    save(fig, "latency")
+
+    rows = "\n".join(
+        f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>" for k, v in summary_rows(rec)
+    )
+    imgs = "\n".join(
+        f'<figure><img src="{name}.png" alt="{name}"><figcaption>{name}</figcaption></figure>'
+        for name in PLOTS
+    )
+    page = f"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>rtloop report — {html.escape(Path(rec.path).name)}</title>
+<style>
+body {{ font-family: sans-serif; margin: 1.5em; max-width: 1000px; }}
+table {{ border-collapse: collapse; margin-bottom: 1em; }}
+th, td {{ text-align: left; padding: 2px 10px; border-bottom: 1px solid #ddd; font-size: 0.9em; }}
+figure {{ margin: 0.5em 0; }} img {{ max-width: 100%; }}
+figcaption {{ font-size: 0.8em; color: #555; }}
+</style></head><body>
+<h1>rtloop run report</h1>
+<table>
+{rows}
+</table>
+{imgs}
+</body></html>
+"""
+    index = out / "index.html"
+    index.write_text(page, encoding="utf-8")
+    files.append(index)
+    return files
