@@ -55,6 +55,7 @@ class FakeStage(Driver):
         self.opened = 0
         self.closed = 0
         self.safe_states: list[float] = []
+        self.keep_writes = True
 
     @property
     def limits(self) -> HardwareLimits:
@@ -101,7 +102,8 @@ class FakeStage(Driver):
 
     def write(self, volts: float) -> None:
         self.u = self.limits.clamp(volts)
-        self.writes.append(self.u)
+        if self.keep_writes:
+            self.writes.append(self.u)
 
 
 class Proportional:

@@ -36,7 +36,7 @@ from rtloop.errors import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK
 from rtloop.runtime.clock import Clock
 from rtloop.runtime.jitter import JitterMonitor
 from rtloop.runtime.loop import FixedRateLoop, LoopResult, StopRequest
-from rtloop.runtime.rt import RealtimeSettings
+from rtloop.runtime.rt import RealtimeSettings, switch_interval_for
 from rtloop.runtime.safety import Fault, Supervisor, Transition
 from rtloop.signals import Waveform
 from rtloop.telemetry.recorder import Recorder
@@ -78,14 +78,14 @@ class StatusReporter:
         self.events: queue.SimpleQueue[str] = queue.SimpleQueue()
         self.file_error: str | None = None
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="rtloop-status", daemon=True)
+        self.thread = threading.Thread(target=self._run, name="rtloop-status", daemon=True)
 
     def post(self, line: str) -> None:
         """Queue one log line (called from the loop thread on a rare event)."""
         self.events.put(line)
 
     def start(self) -> None:
-        self._thread.start()
+        self.thread.start()
 
     def _say(self, line: str) -> None:
         if self.stream is not None:
@@ -126,8 +126,8 @@ class StatusReporter:
     def stop(self) -> None:
         """Stop the thread, print what is still queued, write the final status file."""
         self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join()
+        if self.thread.is_alive():
+            self.thread.join()
         self._drain()
         self._report(final=True)
 
@@ -336,7 +336,8 @@ class Daemon:
             mlockall=loop_cfg.mlockall if realtime else False,
             gc_freeze=loop_cfg.gc_freeze,
             timer_slack=realtime,
-            switch_interval_s=None if not realtime else RealtimeSettings().switch_interval_s,
+            switch_interval_s=switch_interval_for(loop_cfg.spin_s) if realtime else None,
+            helper_tids=self._helper_tids(),
         )
         if not realtime and (loop_cfg.sched_fifo_priority or loop_cfg.cpu_affinity or loop_cfg.mlockall):
             self._warn(
@@ -352,6 +353,12 @@ class Daemon:
         finally:
             rt.restore()
         self.supervisor.finish(self.clock.now_s())
+
+    def _helper_tids(self) -> list[int]:
+        threads = [self.reporter.thread]
+        if self.recorder is not None and self.recorder.thread is not None:
+            threads.append(self.recorder.thread)
+        return [t.native_id for t in threads if t.native_id is not None and t.is_alive()]
 
     # ------------------------------------------------------------------------------------ results
     def _summary(self, open_fault: Fault | None) -> dict[str, Any]:

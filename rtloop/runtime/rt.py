@@ -9,6 +9,12 @@ Always, for the realtime clock: the thread's timer slack is set to 1 ns (``PR_SE
 default of 50 µs would make every sleep wake up to 50 µs late), and the interpreter's thread switch
 interval is shortened so that the loop gets the GIL back quickly from the recorder's writer thread.
 
+The GIL is the loop's one shared resource with its helper threads (recorder writer, status). A helper
+that holds the GIL and is then preempted by an ordinary process would stall the FIFO loop for a whole
+scheduler time slice (milliseconds): priority inversion. So when SCHED_FIFO is granted, the helper
+threads (``helper_tids``) get SCHED_FIFO too, at a lower priority: nothing but a higher-priority thread
+can preempt them while they hold the GIL, and the loop still preempts them.
+
 When the system refuses a setting the run goes on without it: :meth:`RealtimeSettings.apply` returns one
 warning line per refusal (the daemon prints each on stderr and puts it in the run summary). Apply these
 in the loop thread after the helper threads are started: threads inherit the scheduling policy.
@@ -36,6 +42,14 @@ _RT_RUNTIME = Path("/proc/sys/kernel/sched_rt_runtime_us")
 SWITCH_INTERVAL_S = 1e-4
 
 
+def switch_interval_for(spin_s: float) -> float:
+    """The switch interval for a loop that spins ``spin_s`` (holding the GIL) before each tick: longer
+    than the spin plus a tick, so a helper waiting for the GIL does not force the loop to drop it in the
+    middle of its spin (it gets it when the loop sleeps), short enough that a helper holding the GIL at
+    a deadline gives it up quickly. At least 100 µs, at most 5 ms."""
+    return min(max(SWITCH_INTERVAL_S, spin_s + 5e-5), 5e-3)
+
+
 def _libc() -> Any:
     return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
 
@@ -56,6 +70,7 @@ class RealtimeSettings:
         gc_freeze: bool = True,
         timer_slack: bool = True,
         switch_interval_s: float | None = SWITCH_INTERVAL_S,
+        helper_tids: list[int] | None = None,
     ) -> None:
         self.sched_fifo_priority = int(sched_fifo_priority)
         self.cpu_affinity = list(cpu_affinity or [])
@@ -63,6 +78,7 @@ class RealtimeSettings:
         self.gc_freeze = bool(gc_freeze)
         self.timer_slack = bool(timer_slack)
         self.switch_interval_s = switch_interval_s
+        self.helper_tids = [t for t in (helper_tids or []) if t]
         self.applied: dict[str, Any] = {}
         self.warnings: list[str] = []
         self._undo: list[Any] = []
@@ -121,6 +137,18 @@ class RealtimeSettings:
             return
         self.applied["sched_fifo_priority"] = prio
         self._undo.append(lambda: os.sched_setscheduler(0, old_policy, old_param))
+        helper_prio = max(lo, prio - 10)
+        lifted = []
+        for tid in self.helper_tids:
+            try:
+                old_h = (os.sched_getscheduler(tid), os.sched_getparam(tid))
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(helper_prio))
+            except OSError:
+                continue  # the thread has ended, or the system refused: the loop's own policy stands
+            lifted.append(tid)
+            self._undo.append(lambda tid=tid, old_h=old_h: os.sched_setscheduler(tid, *old_h))
+        if lifted:
+            self.applied["helper_fifo_priority"] = helper_prio
         try:
             runtime_us = int(_RT_RUNTIME.read_text().strip())
         except (OSError, ValueError):

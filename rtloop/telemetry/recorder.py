@@ -253,7 +253,7 @@ class Recorder:
         self.blocks_written = 0
         self.ticks_written = 0
         self._writer: RecordingWriter | None = None
-        self._thread: threading.Thread | None = None
+        self.thread: threading.Thread | None = None
         self._stop = threading.Event()
         self.append = self.ring.append  # the loop calls this every tick: one attribute lookup less
 
@@ -270,8 +270,8 @@ class Recorder:
             raise BadInputError(
                 str(self.path), None, f"cannot create the recording ({exc.strerror or exc})"
             ) from None
-        self._thread = threading.Thread(target=self._run, name="rtloop-recorder", daemon=True)
-        self._thread.start()
+        self.thread = threading.Thread(target=self._run, name="rtloop-recorder", daemon=True)
+        self.thread.start()
 
     def flush(self, last_compute_us: float = 0.0, last_flags: int = 0) -> None:
         """Hand the part-filled block to the writer now (fault, signal); the writer writes it within
@@ -316,9 +316,9 @@ class Recorder:
         """Stop the thread, write every remaining block and the summary frame, close the file."""
         self.ring.flush(last_compute_us, last_flags)
         self._stop.set()
-        if self._thread is not None:
-            self._thread.join()
-            self._thread = None
+        if self.thread is not None:
+            self.thread.join()
+            self.thread = None
         if self._writer is None:
             return
         if not self._io_failed:

@@ -1,0 +1,385 @@
+"""``rtloop bench loop``: what the fixed-rate loop achieves on this machine, against a naive loop.
+
+Three measurements on the rig file given (the simulated rig by default), controller, supervisor and
+recording in the loop:
+
+1. ``fast``: ``rate_hz`` (10 kHz) for ``seconds`` (30 s) on the real-time clock with the real-time
+   settings (SCHED_FIFO, the loop pinned to one CPU, mlockall) — then, in the same run, a naive loop
+   over the same driver, controller and supervisor that ``time.sleep``s until each deadline (default
+   timer slack and policy, no spin, no recording). Wake latency p50/p99/p99.9/max for both and the ratio
+   of their p99, overrun share, per-tick compute (controller + reference + supervisor + recorder; the
+   driver's read and write, which step the simulated plant, excluded).
+2. ``loaded``: ``hog_rate_hz`` (1 kHz) for ``hog_seconds`` with a CPU-bound process spinning on another
+   CPU: overruns counted, faults as the overrun policy of the rig says (our loop, then the naive one).
+3. ``allocation``: the loop on the virtual clock under ``tracemalloc``, for two tick counts: the blocks
+   still allocated after each run, and their difference per tick (0 when the tick allocates nothing
+   that it keeps).
+
+Targets (issue 4): fast p99 wake latency ≥ 5× better than the naive loop's; compute p99 ≤ 25 µs.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import gc
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import tracemalloc
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+from drivers.base import Driver, DriverError, DriverTimeout
+from rtloop.config import Rig, load_rig
+from rtloop.control.base import Controller
+from rtloop.runtime.clock import Clock, RealtimeClock, VirtualClock
+from rtloop.runtime.daemon import Daemon
+from rtloop.runtime.jitter import JitterMonitor
+from rtloop.runtime.loop import FixedRateLoop
+from rtloop.runtime.safety import Supervisor
+from rtloop.telemetry.recorder import Recorder
+
+DriverFactory = Callable[[Rig, Clock], Driver]
+ControllerFactory = Callable[[Rig], Controller]
+
+TARGET_P99_RATIO = 5.0
+TARGET_COMPUTE_P99_US = 25.0
+
+
+def _cpus() -> list[int]:
+    try:
+        return sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return list(range(os.cpu_count() or 1))
+
+
+def naive_loop(
+    driver: Driver,
+    controller: Controller,
+    rig: Rig,
+    supervisor: Supervisor,
+    jitter: JitterMonitor,
+    clock: RealtimeClock,
+    period_s: float,
+    duration_s: float,
+) -> int:
+    """The baseline: the same tick (read, controller, supervisor, write), ``time.sleep`` until each
+    deadline, late ticks run at once. Returns the ticks run."""
+    reference = rig.config.reference.build(rig.base_dir)
+    period = round(period_s * 1e9)
+    end = round(duration_s * 1e9)
+    perf = time.perf_counter_ns
+    clock.start()
+    deadline, prev_wake, ticks = 0, 0, 0
+    while deadline < end:
+        now = clock.now_ns()
+        if deadline > now:
+            time.sleep((deadline - now) * 1e-9)
+        wake = clock.now_ns()
+        t_s = wake * 1e-9
+        try:
+            m = driver.read()
+            ok = True
+        except DriverTimeout:
+            m, ok = driver.measurement, False
+        t0 = perf()
+        u = supervisor.filter(controller.step(reference.value(t_s), m), m.x_um, m.status, t_s, ok)
+        t1 = perf()
+        driver.write(u)
+        deadline += period
+        jitter.observe(
+            wake - (deadline - period),
+            (wake - prev_wake - period) if ticks else 0,
+            t1 - t0,
+            clock.now_ns() > deadline,
+        )
+        prev_wake = wake
+        ticks += 1
+    return ticks
+
+
+def _figures(jm: JitterMonitor, ticks: int) -> dict[str, Any]:
+    s = jm.summary()
+    return {
+        "ticks": ticks,
+        "latency_us": s["latency_us"],
+        "period_error_us": s["period_error_us"],
+        "compute_us": s["compute_us"],
+        "overruns": s["overruns"],
+        "overrun_share": s["overruns"] / ticks if ticks else math.nan,
+    }
+
+
+@contextlib.contextmanager
+def cpu_hog(cpu: int | None) -> Iterator[int | None]:
+    """A CPU-bound child process pinned to ``cpu`` for the duration (None: no hog); yields its pid."""
+    if cpu is None:
+        yield None
+        return
+    code = f"import os\nos.sched_setaffinity(0, {{{cpu}}})\nwhile True:\n    pass\n"
+    child = subprocess.Popen([sys.executable, "-c", code])
+    try:
+        yield child.pid
+    finally:
+        child.kill()  # only the process started here, by its handle
+        child.wait()
+
+
+class LoopBench:
+    """Runs the three measurements; :meth:`run` returns one JSON-able dict."""
+
+    def __init__(
+        self,
+        rig_path: str | Path | None,
+        overrides: list[str],
+        make_driver: DriverFactory,
+        make_controller: ControllerFactory,
+        *,
+        seconds: float = 30.0,
+        rate_hz: float = 10_000.0,
+        hog_seconds: float = 30.0,
+        hog_rate_hz: float = 1_000.0,
+        alloc_ticks: int = 20_000,
+        fifo_priority: int = 50,
+        loop_cpu: int | None = None,
+        progress: Callable[[str], None] | None = None,
+    ) -> None:
+        self.rig_path = rig_path
+        self.overrides = list(overrides)
+        self.make_driver = make_driver
+        self.make_controller = make_controller
+        self.seconds, self.rate_hz = float(seconds), float(rate_hz)
+        self.hog_seconds, self.hog_rate_hz = float(hog_seconds), float(hog_rate_hz)
+        self.alloc_ticks = int(alloc_ticks)
+        self.fifo_priority = int(fifo_priority)
+        cpus = _cpus()
+        self.loop_cpu = loop_cpu if loop_cpu is not None else cpus[-1]
+        others = [c for c in cpus if c != self.loop_cpu]
+        self.hog_cpu = others[0] if others else None
+        self.progress = progress or (lambda s: None)
+
+    # ---------------------------------------------------------------------------------------- rigs
+    def _rig(
+        self, rate_hz: float, seconds: float, clock: str, realtime: bool, measure_only: bool = False
+    ) -> Rig:
+        """The rig at ``rate_hz``; the spin is capped at the period (at 10 kHz the loop then sleeps only
+        its ``min_sleep_s`` each tick: on a VM a sleep overshoots by ~40 µs). ``measure_only``: no overrun
+        fault, so the measurement runs its whole length."""
+        period = 1.0 / rate_hz
+        base = load_rig(self.rig_path, self.overrides)
+        spin = min(base.config.loop.spin_s, period)
+        extra = [
+            f"loop.period_s={period!r}",
+            f"loop.duration_s={seconds!r}",
+            f"loop.clock='{clock}'",
+            f"loop.spin_s={spin!r}",
+            f"telemetry.block_s={max(0.1, 10 * period)!r}",
+        ]
+        if measure_only:
+            extra.append("loop.max_consecutive_overruns=0")
+        if realtime:
+            extra += [
+                f"loop.sched_fifo_priority={self.fifo_priority}",
+                f"loop.cpu_affinity=[{self.loop_cpu}]",
+                "loop.mlockall=true",
+            ]
+        return load_rig(self.rig_path, [*self.overrides, *extra])
+
+    def _ours(
+        self, rate_hz: float, seconds: float, tmp: Path, tag: str, measure_only: bool
+    ) -> dict[str, Any]:
+        rig = self._rig(rate_hz, seconds, "realtime", realtime=True, measure_only=measure_only)
+        clock = RealtimeClock(rig.config.loop.spin_s, rig.config.loop.min_sleep_s)
+        driver = self.make_driver(rig, clock)
+        controller = self.make_controller(rig)
+        daemon = Daemon(rig, driver, controller, clock, record_path=tmp / f"{tag}.rtrec", stream=None)
+        summary, code = daemon.run()
+        out = _figures(daemon.jitter, summary["ticks"])
+        out.update(
+            {
+                "exit": code,
+                "faults": summary["faults"],
+                "skipped_ticks": summary["skipped_ticks"],
+                "recorded_ticks": summary["recorded_ticks"],
+                "dropped_ticks": summary["dropped_ticks"],
+                "realtime": summary["realtime"],
+                "warnings": summary["warnings"],
+                "tracking": summary["tracking"],
+                "overrun_policy": rig.config.loop.overrun_policy,
+                "max_consecutive_overruns": rig.config.loop.max_consecutive_overruns,
+                "spin_s": rig.config.loop.spin_s,
+            }
+        )
+        return out
+
+    def _naive(self, rate_hz: float, seconds: float) -> dict[str, Any]:
+        rig = self._rig(rate_hz, seconds, "realtime", realtime=False)
+        clock = RealtimeClock(0.0, 0.0)
+        driver = self.make_driver(rig, clock)
+        controller = self.make_controller(rig)
+        jm = JitterMonitor()
+        ticks = 0
+        with driver:
+            sup = Supervisor(rig.config.safety, rig.config.loop.period_s, driver.limits)
+            sup.warm_up()
+            jm.warm_up()
+            controller.reset()
+            sup.arm()
+            try:
+                ticks = naive_loop(driver, controller, rig, sup, jm, clock, rig.config.loop.period_s, seconds)
+            except DriverError as exc:
+                return {"error": f"{type(exc).__name__}: {exc}"}
+            finally:
+                driver.safe_state(sup.safe_v)
+        return _figures(jm, ticks)
+
+    # ---------------------------------------------------------------------------------------- allocation
+    def _allocation(self, tmp: Path) -> dict[str, Any]:
+        def blocks_after(n: int) -> tuple[int, int]:
+            rig = self._rig(1000.0, 3600.0, "virtual", realtime=False)
+            clock = VirtualClock()
+            driver = self.make_driver(rig, clock)
+            controller = self.make_controller(rig)
+            with driver:
+                sup = Supervisor(rig.config.safety, rig.config.loop.period_s, driver.limits)
+                jm = JitterMonitor()
+                rec = Recorder(tmp / f"alloc{n}.rtrec", {}, block_ticks=100, ring_blocks=8)
+                rec.start()
+                loop = FixedRateLoop(
+                    clock=clock,
+                    driver=driver,
+                    controller=controller,
+                    reference=rig.config.reference.build(rig.base_dir),
+                    supervisor=sup,
+                    jitter=jm,
+                    period_s=rig.config.loop.period_s,
+                    duration_s=None,
+                    recorder=rec,
+                )
+                sup.warm_up()
+                jm.warm_up()
+                rec.ring.warm_up()
+                controller.reset()
+                sup.arm()
+                clock.start()
+                loop.run(max_ticks=200)  # warm: first-call caches, the file's buffer
+                gc.collect()
+                tracemalloc.start(25)
+                before = tracemalloc.take_snapshot()
+                loop.run(max_ticks=n)
+                after = tracemalloc.take_snapshot()
+                tracemalloc.stop()
+                rec.close()
+            # the writer thread packs and frees blocks while the loop runs (its frames start in
+            # threading.py): count what the loop thread keeps
+            keep = [
+                tracemalloc.Filter(False, tracemalloc.__file__),
+                tracemalloc.Filter(False, threading.__file__, all_frames=True),
+            ]
+            diff = after.filter_traces(keep).compare_to(before.filter_traces(keep), "filename")
+            return sum(d.count_diff for d in diff), sum(d.size_diff for d in diff)
+
+        n1, n2 = 2_000, 2_000 + self.alloc_ticks
+        b1, s1 = blocks_after(n1)
+        b2, s2 = blocks_after(n2)
+        return {
+            "ticks": [n1, n2],
+            "net_blocks": [b1, b2],
+            "net_bytes": [s1, s2],
+            "net_blocks_per_tick": (b2 - b1) / (n2 - n1),
+            "net_bytes_per_tick": (s2 - s1) / (n2 - n1),
+        }
+
+    # ---------------------------------------------------------------------------------------- run
+    def run(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "machine": {
+                "cpus": _cpus(),
+                "loop_cpu": self.loop_cpu,
+                "hog_cpu": self.hog_cpu,
+                "python": sys.version.split()[0],
+            },
+            "rig": str(self.rig_path) if self.rig_path is not None else None,
+        }
+        with tempfile.TemporaryDirectory(prefix="rtloop-bench-") as td:
+            tmp = Path(td)
+            self.progress(f"fast: ours, {self.rate_hz:g} Hz for {self.seconds:g} s")
+            ours = self._ours(self.rate_hz, self.seconds, tmp, "fast", measure_only=True)
+            self.progress(f"fast: naive, {self.rate_hz:g} Hz for {self.seconds:g} s")
+            naive = self._naive(self.rate_hz, self.seconds)
+            ratio = (
+                naive["latency_us"]["p99"] / ours["latency_us"]["p99"] if "error" not in naive else math.nan
+            )
+            out["fast"] = {
+                "rate_hz": self.rate_hz,
+                "seconds": self.seconds,
+                "ours": ours,
+                "naive": naive,
+                "latency_p99_ratio": ratio,
+                "targets": {
+                    "latency_p99_ratio_min": TARGET_P99_RATIO,
+                    "latency_p99_ratio_met": bool(ratio >= TARGET_P99_RATIO),
+                    "compute_p99_max_us": TARGET_COMPUTE_P99_US,
+                    "compute_p99_met": bool(ours["compute_us"]["p99"] <= TARGET_COMPUTE_P99_US),
+                },
+            }
+            with cpu_hog(self.hog_cpu) as hog_pid:
+                self.progress(
+                    f"loaded: ours, {self.hog_rate_hz:g} Hz for {self.hog_seconds:g} s, "
+                    f"hog on CPU {self.hog_cpu}"
+                )
+                ours_l = self._ours(self.hog_rate_hz, self.hog_seconds, tmp, "loaded", measure_only=False)
+                self.progress(f"loaded: naive, {self.hog_rate_hz:g} Hz for {self.hog_seconds:g} s")
+                naive_l = self._naive(self.hog_rate_hz, self.hog_seconds)
+            out["loaded"] = {
+                "rate_hz": self.hog_rate_hz,
+                "seconds": self.hog_seconds,
+                "hog_cpu": self.hog_cpu,
+                "hog_pid": hog_pid,
+                "ours": ours_l,
+                "naive": naive_l,
+            }
+            self.progress(f"allocation: tracemalloc over {self.alloc_ticks} ticks")
+            out["allocation"] = self._allocation(tmp)
+        return out
+
+
+def bench_text(r: dict[str, Any]) -> str:
+    """The benchmark's figures for people."""
+
+    def row(name: str, d: dict[str, Any]) -> str:
+        if "error" in d:
+            return f"  {name:<7} error: {d['error']}"
+        lat, comp = d["latency_us"], d["compute_us"]
+        return (
+            f"  {name:<7} latency p50 {lat['p50']:8.2f}  p99 {lat['p99']:8.2f}  p99.9 {lat['p999']:8.2f}  "
+            f"max {lat['max']:9.1f} µs | compute p50 {comp['p50']:6.2f}  p99 {comp['p99']:6.2f}  "
+            f"max {comp['max']:8.1f} µs | overruns {d['overruns']} ({100 * d['overrun_share']:.3f} %)"
+        )
+
+    f, lo, al = r["fast"], r["loaded"], r["allocation"]
+    lines = [
+        f"fast: {f['rate_hz']:g} Hz for {f['seconds']:g} s",
+        row("ours", f["ours"]),
+        row("naive", f["naive"]),
+        f"  p99 latency naive/ours = {f['latency_p99_ratio']:.1f}x (target >= {TARGET_P99_RATIO:g}x: "
+        f"{'met' if f['targets']['latency_p99_ratio_met'] else 'NOT met'}); compute p99 "
+        f"{f['ours']['compute_us']['p99']:.2f} µs (target <= {TARGET_COMPUTE_P99_US:g}: "
+        f"{'met' if f['targets']['compute_p99_met'] else 'NOT met'})",
+        f"  faults {[x['kind'] for x in f['ours']['faults']]}, realtime {f['ours']['realtime']}, "
+        f"warnings {f['ours']['warnings']}",
+        f"loaded: {lo['rate_hz']:g} Hz for {lo['seconds']:g} s, CPU hog on CPU {lo['hog_cpu']}",
+        row("ours", lo["ours"]),
+        row("naive", lo["naive"]),
+        f"  faults {[x['kind'] for x in lo['ours']['faults']]} (policy {lo['ours']['overrun_policy']}, "
+        f"fault after {lo['ours']['max_consecutive_overruns']} in a row), "
+        f"skipped {lo['ours']['skipped_ticks']}",
+        f"allocation: net blocks {al['net_blocks']} after {al['ticks']} ticks → "
+        f"{al['net_blocks_per_tick']:.5f} blocks/tick, {al['net_bytes_per_tick']:.3f} B/tick",
+    ]
+    return "\n".join(lines)
