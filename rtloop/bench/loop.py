@@ -349,7 +349,31 @@ class LoopBench:
         return out
 
 
-def bench_text(r: dict[str, Any]) -> str:
+def default_rig() -> Path | None:
+    """``configs/sim.toml`` of the source tree (the simulated rig), or None (all defaults: kind sim)."""
+    p = Path(__file__).resolve().parents[2] / "configs" / "sim.toml"
+    return p if p.is_file() else None
+
+
+def run(quick: bool = False) -> dict[str, Any]:
+    """``rtloop bench loop``: the figures of the issue on the simulated rig (``quick``: 2 s each)."""
+    from rtloop.cli import _build_controller, _build_driver  # the CLI is where concrete pieces are wired
+
+    secs = 2.0 if quick else 30.0
+    bench = LoopBench(
+        default_rig(),
+        [],
+        _build_driver,
+        _build_controller,
+        seconds=secs,
+        hog_seconds=secs,
+        alloc_ticks=5_000 if quick else 20_000,
+        progress=lambda line: print(f"rtloop bench loop: {line}", file=sys.stderr, flush=True),
+    )
+    return bench.run()
+
+
+def format_text(r: dict[str, Any]) -> str:
     """The benchmark's figures for people."""
 
     def row(name: str, d: dict[str, Any]) -> str:
