@@ -284,7 +284,8 @@ class LoopBench:
             diff = after.filter_traces(keep).compare_to(before.filter_traces(keep), "filename")
             return sum(d.count_diff for d in diff), sum(d.size_diff for d in diff)
 
-        n1, n2 = 2_000, 2_000 + self.alloc_ticks
+        n1 = max(200, self.alloc_ticks // 10)
+        n2 = n1 + self.alloc_ticks
         b1, s1 = blocks_after(n1)
         b2, s2 = blocks_after(n2)
         return {

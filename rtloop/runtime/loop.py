@@ -102,6 +102,8 @@ class FixedRateLoop:
         self.max_consecutive_overruns = int(max_consecutive_overruns)
         self.stop = stop or StopRequest()
         self.result = LoopResult()
+        self._next_deadline = 0  # a run cut short by max_ticks resumes on the same schedule
+        self._prev_wake = -1  # no tick yet: no period to measure
 
     def run(self, max_ticks: int | None = None) -> LoopResult:
         """Run until the supervisor is stopped (or ``max_ticks`` ticks, for measurements)."""
@@ -124,8 +126,8 @@ class FixedRateLoop:
         ticks = 0
         skipped = 0
         consecutive = 0
-        deadline = 0
-        prev_wake = 0
+        deadline = self._next_deadline
+        prev_wake = self._prev_wake
         prev_compute_us = 0.0
         prev_flags = 0
         late = 0
@@ -212,7 +214,7 @@ class FixedRateLoop:
                     )
             else:
                 consecutive = 0
-            jit.observe(latency, (wake - prev_wake - period) if ticks > 1 else 0, compute, overrun)
+            jit.observe(latency, (wake - prev_wake - period) if prev_wake >= 0 else 0, compute, overrun)
             prev_compute_us = compute * 1e-3
             prev_flags = FLAG_OVERRUN if overrun else 0
             prev_wake = wake
@@ -241,6 +243,7 @@ class FixedRateLoop:
             if max_ticks is not None and ticks >= max_ticks:
                 ended_by = "max_ticks"
                 break
+        self._next_deadline, self._prev_wake = deadline, prev_wake
         res.ticks = ticks
         res.skipped = skipped
         res.ended_by = ended_by
