@@ -147,17 +147,25 @@ def _build_driver(rig: Rig, clock: Clock) -> Driver:
 
 
 def _build_controller(rig: Rig) -> Controller:
-    """The controller ``[controller] kind`` names (the lead wires each kind here as it lands)."""
-    kind = rig.config.controller.kind
-    available: dict[str, Callable[[Rig], Controller]] = {}
-    if kind not in available:
+    """The controller ``[controller] kind`` names, with its hysteresis model file when it needs one."""
+    from rtloop.control.build import build_controller
+    from rtloop.identify.modelfile import load_model
+
+    cfg = rig.config.controller
+    source = str(rig.path) if rig.path is not None else "<defaults>"
+    model = load_model(rig.resolve(cfg.model)) if cfg.model else None
+    if model is None and cfg.kind in ("mrac", "feedforward"):
         raise BadInputError(
-            str(rig.path) if rig.path is not None else "<defaults>",
-            "controller.kind",
-            f"controller {kind!r} is not available in this build yet"
-            + (f" (available: {', '.join(sorted(available))})" if available else ""),
+            source,
+            "controller.model",
+            f"controller {cfg.kind!r} needs a hysteresis model file (rtloop identify writes one), "
+            "or choose controller.kind = 'pid'",
         )
-    return available[kind](rig)
+    safety = rig.config.safety
+    try:
+        return build_controller(cfg, model, rig.config.loop.period_s, safety.u_min_v, safety.u_max_v)
+    except ValueError as exc:
+        raise BadInputError(source, "controller", str(exc)) from None
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
