@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any, NoReturn
 
 from rtloop import __version__
 from rtloop.errors import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_OK, BadInputError, RtloopError
+from rtloop.jsonable import jsonable as _jsonable
 
 if TYPE_CHECKING:
     from drivers.base import Driver
@@ -32,19 +33,6 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         self.exit(EXIT_BAD_INPUT, f"{self.prog}: {message}\n")
-
-
-def _jsonable(obj: Any) -> Any:
-    """``obj`` with non-finite floats as null (JSON has no nan/inf) and numpy scalars as Python ones."""
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if hasattr(obj, "item") and callable(obj.item) and getattr(obj, "shape", None) == ():
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 
 def emit(args: argparse.Namespace, obj: dict[str, Any], text: str) -> None:

@@ -15,15 +15,15 @@ import numpy as np
 import pytest
 
 from rtloop.errors import BadInputError
-from rtloop.telemetry.recorder import COLUMNS, FLAG_OVERRUN, Recorder, TickRing
+from rtloop.telemetry.recorder import COLUMNS, FLAG_OVERRUN, Recorder, TickRing, append_tick
 from rtloop.telemetry.recording import read_recording
 from tests.conftest import ROOT
 
 
 def _tick(ring: TickRing | Recorder, k: int, prev_compute: float = 0.0, prev_flags: int = 0) -> None:
-    ring.append(
-        prev_compute, prev_flags, k * 1e-3, 1.0 * k, 2.0 * k, 0.0, 3.0 * k, 4.0 * k, 0.0, 0.0, 0.5, 1.0
-    )
+    r = ring.ring if isinstance(ring, Recorder) else ring
+    row = (k * 1e-3, 1.0 * k, 2.0 * k, 0.0, 3.0 * k, 4.0 * k, 0.0, 0.0, 0.5, 1.0)
+    append_tick(r.data, r.lengths, r.rs, prev_compute, prev_flags, *row)
 
 
 def test_blocks_publish_after_their_last_row_is_completed() -> None:

@@ -33,6 +33,7 @@ from rtloop import __version__
 from rtloop.config import Rig
 from rtloop.control.base import Controller
 from rtloop.errors import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK
+from rtloop.jsonable import jsonable
 from rtloop.runtime.clock import Clock
 from rtloop.runtime.jitter import JitterMonitor
 from rtloop.runtime.loop import FixedRateLoop, LoopResult, StopRequest
@@ -107,7 +108,7 @@ class StatusReporter:
             self._say(status_line(snap))
         if self.status_file is not None:
             try:
-                write_status_file(self.status_file, _json_safe(snap))
+                write_status_file(self.status_file, jsonable(snap))
             except OSError as exc:
                 if self.file_error is None:
                     self.file_error = (
@@ -130,16 +131,6 @@ class StatusReporter:
             self.thread.join()
         self._drain()
         self._report(final=True)
-
-
-def _json_safe(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 
 def status_line(s: dict[str, Any]) -> str:

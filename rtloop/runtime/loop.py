@@ -32,7 +32,7 @@ from rtloop.runtime.clock import Clock
 from rtloop.runtime.jitter import JitterMonitor
 from rtloop.runtime.safety import ARMED, FAULT, RUNNING, STOPPED, Supervisor
 from rtloop.signals import Waveform
-from rtloop.telemetry.recorder import FLAG_LATE, FLAG_OVERRUN, STATUS_SHIFT, Recorder
+from rtloop.telemetry.recorder import FLAG_LATE, FLAG_OVERRUN, STATUS_SHIFT, Recorder, append_tick
 
 
 @dataclass
@@ -112,7 +112,8 @@ class FixedRateLoop:
         st = sup.st
         sup_filter = sup.filter
         rec = self.recorder
-        append = rec.append if rec is not None else None
+        if rec is not None:
+            ring_data, ring_lengths, ring_rs = rec.ring.data, rec.ring.lengths, rec.ring.rs
         perf = time.perf_counter_ns
         period = self.period_ns
         duration = self.duration_ns
@@ -184,8 +185,11 @@ class FixedRateLoop:
                     sum_sq += d * d
                     sum_abs += d if d >= 0.0 else -d
             flags = sup.flags + (m.status << STATUS_SHIFT) + late
-            if append is not None:
-                append(
+            if rec is not None:
+                append_tick(
+                    ring_data,
+                    ring_lengths,
+                    ring_rs,
                     prev_compute_us, prev_flags, t_s, ref, x, m.f_n, u_raw, u,
                     ctrl.x_m_um, ctrl.e_um, latency * 1e-3, flags,
                 )  # fmt: skip

@@ -227,6 +227,25 @@ def _filter(st: Any, prm: Any, u_raw: float, x_um: float, status: int, t_s: floa
     return u
 
 
+_DETAILS: dict[str, Callable[[float, float, SafetyConfig], str]] = {
+    "sensor_nonfinite": lambda v, aux, c: f"x_um = {v}",
+    "device_error": lambda v, aux, c: (
+        f"the driver flagged a device error on the sample (status 0x{int(aux):x})"
+    ),
+    "sensor_saturated": lambda v, aux, c: (
+        f"the sensor is at the end of its range (x_um = {v:g}, status 0x{int(aux):x})"
+    ),
+    "envelope": lambda v, aux, c: f"x_um = {v:g} outside [{c.x_min_um:g}, {c.x_max_um:g}]",
+    "stale_sensor": lambda v, aux, c: f"{int(v)} samples in a row flagged stale",
+    "stuck_sensor": lambda v, aux, c: (
+        f"x_um frozen at {v:g} for {c.stuck_ticks} ticks while u moved {aux:.3g} V"
+    ),
+    "controller_nonfinite": lambda v, aux, c: f"controller output = {v} V",
+    "driver_timeout": lambda v, aux, c: f"{int(v)} reads in a row timed out",
+}
+"""The explanation of each fault the kernel latches, from the value that tripped it."""
+
+
 @dataclass(frozen=True)
 class Fault:
     """A latched fault: when (s on the loop clock), what kind (see the module table), why."""
@@ -390,26 +409,9 @@ class Supervisor:
             )
 
     def _detail(self, code: int) -> str:
-        st, cfg = self.st, self.config
-        v, aux = float(st[S_FAULT_VALUE]), float(st[S_FAULT_AUX])
-        kind = FAULT_KINDS[code]
-        if kind == "sensor_nonfinite":
-            return f"x_um = {v}"
-        if kind == "device_error":
-            return f"the driver flagged a device error on the sample (status 0x{int(aux):x})"
-        if kind == "sensor_saturated":
-            return f"the sensor is at the end of its range (x_um = {v:g}, status 0x{int(aux):x})"
-        if kind == "envelope":
-            return f"x_um = {v:g} outside [{cfg.x_min_um:g}, {cfg.x_max_um:g}]"
-        if kind == "stale_sensor":
-            return f"{int(v)} samples in a row flagged stale"
-        if kind == "stuck_sensor":
-            return f"x_um frozen at {v:g} for {cfg.stuck_ticks} ticks while u moved {aux:.3g} V"
-        if kind == "controller_nonfinite":
-            return f"controller output = {v} V"
-        if kind == "driver_timeout":
-            return f"{int(v)} reads in a row timed out"
-        return ""
+        """Why the kernel latched fault ``code``: the value it saw (v) and its second figure (aux)."""
+        v, aux = float(self.st[S_FAULT_VALUE]), float(self.st[S_FAULT_AUX])
+        return _DETAILS[FAULT_KINDS[code]](v, aux, self.config)
 
     def trip(self, kind: str, t_s: float, detail: str) -> None:
         """A fault found outside the kernel (driver error, controller error, overrun, recorder)."""

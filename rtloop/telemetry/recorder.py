@@ -1,6 +1,6 @@
 """Recording every tick: a preallocated ring the loop writes into, a writer thread that writes blocks.
 
-The loop's ``append`` is one numba call that stores one tick's row into the current block of the ring
+The loop's :func:`append_tick` is one numba call that stores one tick's row into the current block of the ring
 (float64, ``[blocks, columns, ticks]``). A block is handed to the writer thread when it is full (after its
 last row is completed, see below); the writer packs each whole block as one columnar frame of the native
 recording (:class:`rtloop.telemetry.recording.RecordingWriter`) and frees its slot. The hand-off is two
@@ -89,7 +89,7 @@ def _complete_prev(data: Any, lengths: Any, rs: Any, prev_compute_us: float, pre
 
 
 @numba.njit(cache=True)
-def _append(
+def append_tick(
     data: Any,
     lengths: Any,
     rs: Any,
@@ -106,6 +106,9 @@ def _append(
     latency_us: float,
     flags: float,
 ) -> None:
+    """The loop's per-tick call, on a ring's ``data``, ``lengths``, ``rs``: complete the previous row with
+    its compute time (µs) and late flag bits, then store this tick's row (dropped and counted when the
+    writer is a whole ring behind)."""
     _complete_prev(data, lengths, rs, prev_compute_us, prev_flags)
     n_blocks = data.shape[0]
     if rs[R_WRITING] == 0:
@@ -162,27 +165,6 @@ class TickRing:
         self.rs = np.zeros(N_RSTATE, dtype=np.int64)
         self.rs[R_BLOCK_TICKS] = block_ticks
 
-    def append(
-        self,
-        prev_compute_us: float,
-        prev_flags: int,
-        t_s: float,
-        ref_um: float,
-        x_um: float,
-        f_n: float,
-        u_raw_v: float,
-        u_v: float,
-        xm_um: float,
-        e_um: float,
-        latency_us: float,
-        flags: float,
-    ) -> None:
-        """Complete the previous row (its compute time in µs and late flag bits), store this tick's."""
-        _append(
-            self.data, self.lengths, self.rs, prev_compute_us, prev_flags,
-            t_s, ref_um, x_um, f_n, u_raw_v, u_v, xm_um, e_um, latency_us, flags,
-        )  # fmt: skip
-
     def flush(self, last_compute_us: float = 0.0, last_flags: int = 0) -> None:
         """Complete the last row and publish the part-filled block."""
         _flush(self.data, self.lengths, self.rs, last_compute_us, last_flags)
@@ -191,7 +173,23 @@ class TickRing:
         """Compile (or load from numba's cache) the kernels on a scratch ring before the run."""
         scratch = TickRing(2, 2)
         for _ in range(3):
-            scratch.append(0.0, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+            append_tick(
+                scratch.data,
+                scratch.lengths,
+                scratch.rs,
+                0.0,
+                0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+            )
         scratch.flush()
 
     @property
@@ -231,9 +229,10 @@ class TickRing:
 class Recorder:
     """The ring plus a writer thread that writes its blocks to a native recording.
 
-    ``start`` opens the file (header frame) and starts the thread; the loop calls ``append`` every tick
-    and ``flush`` on a fault or a signal; ``close(summary)`` drains the ring, appends the summary frame and
-    closes the file. ``error`` is set (text) when the writer failed; the loop turns it into a fault.
+    ``start`` opens the file (header frame) and starts the thread; the loop calls :func:`append_tick` on
+    ``ring`` every tick and ``flush`` on a fault or a signal; ``close(summary)`` drains the ring, appends
+    the summary frame and closes the file. ``error`` is set (text) when the writer failed; the loop turns
+    it into a fault.
     """
 
     def __init__(
@@ -255,7 +254,6 @@ class Recorder:
         self._writer: RecordingWriter | None = None
         self.thread: threading.Thread | None = None
         self._stop = threading.Event()
-        self.append = self.ring.append  # the loop calls this every tick: one attribute lookup less
 
     def start(self) -> None:
         """Create the file (header frame) and start the writer thread. A path that cannot be created is
