@@ -44,7 +44,8 @@ from rtloop.telemetry.recorder import Recorder
 
 
 def _plain(obj: Any) -> Any:
-    """``obj`` as plain JSON-able types (TOML dates become strings), for headers and summaries."""
+    """``obj`` as plain types for msgpack (TOML dates become strings; nan stays nan), for the recording's
+    header and summary frames."""
     return json.loads(json.dumps(obj, default=str))
 
 
@@ -269,8 +270,9 @@ class Daemon:
         self.reporter.start()
         open_fault: Fault | None = None
         signals = _signals(self.stop) if self.install_signals else contextlib.nullcontext()
-        try:
-            with signals:
+        # the handlers stay until the recording is closed: a signal never interrupts the clean-up
+        with signals:
+            try:
                 try:
                     self.driver.open()
                 except DriverError as exc:
@@ -283,15 +285,15 @@ class Daemon:
                             self.supervisor.safe_v if self.supervisor else cfg.safety.safe_v
                         )
                         self.driver.close()
-        finally:
-            summary = self._summary(open_fault)
-            if self.recorder is not None:
-                self.recorder.close(_plain_summary(summary))
-                if self.recorder.error is not None and not any(
-                    f["kind"] == "recorder" for f in summary["faults"]
-                ):
-                    summary["warnings"].append(self.recorder.error)
-            self.reporter.stop()
+            finally:
+                summary = self._summary(open_fault)
+                if self.recorder is not None:
+                    self.recorder.close(_plain(summary))
+                    if self.recorder.error is not None and not any(
+                        f["kind"] == "recorder" for f in summary["faults"]
+                    ):
+                        summary["warnings"].append(self.recorder.error)
+                self.reporter.stop()
         return summary, self._exit_code(summary)
 
     def _run_open(self, reference: Waveform) -> None:
@@ -407,11 +409,6 @@ class Daemon:
         if self.stop.requested:
             return EXIT_INTERRUPTED
         return EXIT_OK
-
-
-def _plain_summary(summary: dict[str, Any]) -> dict[str, Any]:
-    """The summary as the recording stores it (msgpack: plain types; nan stays nan)."""
-    return json.loads(json.dumps(summary, default=str))
 
 
 def summary_text(summary: dict[str, Any]) -> str:
