@@ -74,13 +74,13 @@ def naive_loop(
     period = round(period_s * 1e9)
     end = round(duration_s * 1e9)
     perf = time.perf_counter_ns
-    clock.start()
+    origin = clock.now_ns()  # the clock runs on from before the driver opened; only its origin moves
     deadline, prev_wake, ticks = 0, 0, 0
     while deadline < end:
-        now = clock.now_ns()
+        now = clock.now_ns() - origin
         if deadline > now:
             time.sleep((deadline - now) * 1e-9)
-        wake = clock.now_ns()
+        wake = clock.now_ns() - origin
         t_s = wake * 1e-9
         try:
             m = driver.read()
@@ -96,7 +96,7 @@ def naive_loop(
             wake - (deadline - period),
             (wake - prev_wake - period) if ticks else 0,
             t1 - t0,
-            clock.now_ns() > deadline,
+            clock.now_ns() - origin > deadline,
         )
         prev_wake = wake
         ticks += 1
@@ -266,7 +266,6 @@ class LoopBench:
                 rec.ring.warm_up()
                 controller.reset()
                 sup.arm()
-                clock.start()
                 loop.run(max_ticks=200)  # warm: first-call caches, the file's buffer
                 gc.collect()
                 tracemalloc.start(25)

@@ -1,10 +1,10 @@
 """``rtloop run``: one run of a rig, from arming the supervisor to the summary.
 
-Order of a run: the recording is created (a bad path is bad input, before any hardware is touched); the
-status thread starts; the driver opens and goes to its safe state; the controller is reset; the
-supervisor arms; the real-time settings are applied to this (the loop's) thread; the loop runs; then,
-whatever happened, the settings are undone, the driver is put in its safe state and closed, the ring is
-drained into the recording and the summary frame is appended.
+Order of a run: the recording is created (a bad path is bad input, before any hardware is touched);
+the status thread starts; the clock starts; the driver opens and goes to its safe state; the controller
+is reset; the supervisor arms; the real-time settings are applied to this (the loop's) thread; the loop
+runs; then, whatever happened, the settings are undone, the driver is put in its safe state and closed,
+the ring is drained into the recording and the summary frame is appended.
 
 SIGINT and SIGTERM ramp the output down over ``safety.ramp_s`` and end the run (exit 130); a second
 signal skips the ramp and puts the driver in its safe state at once. A fault ends the run the same way
@@ -273,6 +273,7 @@ class Daemon:
         # the handlers stay until the recording is closed: a signal never interrupts the clean-up
         with signals:
             try:
+                self.clock.start()  # once: the driver's context.now() runs on from here, never back
                 try:
                     self.driver.open()
                 except DriverError as exc:
@@ -341,7 +342,6 @@ class Daemon:
             for w in rt.apply():
                 self._warn(w)
             self.realtime = dict(rt.applied)
-            self.clock.start()
             self.result = loop.run()
         finally:
             rt.restore()

@@ -6,8 +6,10 @@ Each tick, at an absolute deadline ``k · period`` on the loop's clock::
                 ─► driver.write(u_v) ─► recorder.append(tick) ─► jitter.observe(latency, period error,
                    compute, overrun)
 
-Times: ``t_s`` of a tick is its wake time (s since the clock started): the reference is evaluated and the
-tick recorded at the instant the sample was really taken. The compute time of a tick is the controller,
+Times: the loop's time starts at its first tick (the clock itself runs from before the driver was
+opened, so that what the driver sees on ``context.now()`` never jumps). ``t_s`` of a tick is its wake time
+on the loop's time: the reference is evaluated and the tick recorded at the instant the sample was
+really taken. The compute time of a tick is the controller,
 the reference, the supervisor and the recorder (``time.perf_counter_ns``, so virtual runs measure real
 compute too); the driver's read and write are excluded (on the simulated rig they step the plant).
 
@@ -102,6 +104,7 @@ class FixedRateLoop:
         self.max_consecutive_overruns = int(max_consecutive_overruns)
         self.stop = stop or StopRequest()
         self.result = LoopResult()
+        self._origin: int | None = None  # clock time (ns) of the first deadline
         self._next_deadline = 0  # a run cut short by max_ticks resumes on the same schedule
         self._prev_wake = -1  # no tick yet: no period to measure
 
@@ -127,6 +130,9 @@ class FixedRateLoop:
         ticks = 0
         skipped = 0
         consecutive = 0
+        if self._origin is None:
+            self._origin = clock.now_ns()
+        origin = self._origin
         deadline = self._next_deadline
         prev_wake = self._prev_wake
         prev_compute_us = 0.0
@@ -140,7 +146,7 @@ class FixedRateLoop:
         tick_ns = 0
         latency = 0
         while True:
-            wake = clock.wait_until(deadline)
+            wake = clock.wait_until(origin + deadline) - origin
             latency = wake - deadline
             t_s = wake * 1e-9
             # ---- read
@@ -198,7 +204,7 @@ class FixedRateLoop:
             ticks += 1
             # ---- next deadline, overruns
             deadline += period
-            end = clock.now_ns()
+            end = clock.now_ns() - origin
             overrun = end > deadline
             late = 0
             if overrun:
@@ -251,7 +257,7 @@ class FixedRateLoop:
         res.ticks = ticks
         res.skipped = skipped
         res.ended_by = ended_by
-        res.t_end_s = clock.now_s()
+        res.t_end_s = (clock.now_ns() - origin) * 1e-9
         res.tracking_n, res.tracking_sum_sq, res.tracking_sum_abs = n_track, sum_sq, sum_abs
         if rec is not None:
             rec.flush(prev_compute_us, prev_flags)
