@@ -158,12 +158,13 @@ def _build_controller(rig: Rig) -> Controller:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from rtloop.config import load_rig, resolve_path
-    from rtloop.runtime.daemon import Daemon, summary_text
 
     overrides = list(args.overrides)
     if args.duration is not None:
         overrides.append(f"loop.duration_s={args.duration!r}")
     rig = load_rig(args.rig, overrides)
+    from rtloop.runtime.daemon import Daemon, summary_text  # after the rig file is known good: numba
+
     record: Path | None = None
     if args.record is not None:
         record = Path(args.record)  # on the command line: relative to the working directory

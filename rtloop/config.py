@@ -351,6 +351,9 @@ def format_validation_error(source: str, err: ValidationError, prefix: str = "")
     where = ".".join(([prefix] if prefix else []) + loc_parts) or None
     kind = first.get("type", "")
     msg = str(first.get("msg", "invalid value"))
+    if kind == "union_tag_not_found":  # a [reference] (or --set reference.x=...) without its kind
+        where = ".".join(([prefix] if prefix else []) + loc_parts + ["kind"])
+        return BadInputError(source, where, f"required key is missing (one of {', '.join(sorted(tags))})")
     if kind == "extra_forbidden":
         expected = "unknown key"
     elif kind == "missing":

@@ -21,6 +21,8 @@ from tests.conftest import run_cli
         ("[telemetry]\nblock_s = 0\n", "telemetry.block_s"),
         ("[loop]\nperiod_s = 0.001\nspin_s = 0.01\n", "spin_s"),
         ("[loop]\noverrun_policy = 'panic'\n", "loop.overrun_policy"),
+        ("[reference]\namplitude_um = 3\n", "reference.kind"),
+        ("[controller]\nkind = 'mrac'\n", "controller.model"),
     ],
 )
 def test_bad_rig_file_exit_2_one_line(tmp_path: Path, text: str, field: str) -> None:
@@ -47,3 +49,30 @@ def test_bad_duration_argument() -> None:
 def test_bad_set_override_names_the_field() -> None:
     r = run_cli("run", "configs/sim.toml", "--set", "safety.slew_v_per_s=-1")
     assert r.returncode == 2 and "safety.slew_v_per_s" in r.stderr
+
+
+def test_missing_model_file_names_it(tmp_path: Path) -> None:
+    p = tmp_path / "rig.toml"
+    p.write_text("[controller]\nkind = 'mrac'\nmodel = 'models/none.json'\n")
+    r = run_cli("run", str(p))
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert (
+        len(lines) == 1
+        and str(tmp_path / "models" / "none.json") in lines[0]
+        and "no such model file" in lines[0]
+    )
+
+
+def test_unwritable_recording_is_bad_input_before_the_run(tmp_path: Path) -> None:
+    (tmp_path / "file").write_text("")
+    r = run_cli(
+        "run",
+        "configs/sim.toml",
+        "--set",
+        "controller.kind='pid'",
+        "--record",
+        str(tmp_path / "file" / "r.rtrec"),
+    )
+    assert r.returncode == 2 and "cannot create the recording" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1

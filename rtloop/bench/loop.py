@@ -32,17 +32,19 @@ import time
 import tracemalloc
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from drivers.base import Driver, DriverError, DriverTimeout
 from rtloop.config import Rig, load_rig
-from rtloop.control.base import Controller
 from rtloop.runtime.clock import Clock, RealtimeClock, VirtualClock
 from rtloop.runtime.daemon import Daemon
 from rtloop.runtime.jitter import JitterMonitor
 from rtloop.runtime.loop import FixedRateLoop
 from rtloop.runtime.safety import Supervisor
 from rtloop.telemetry.recorder import Recorder
+
+if TYPE_CHECKING:  # importing rtloop.control loads its numba kernels: only for the types here
+    from rtloop.control.base import Controller
 
 DriverFactory = Callable[[Rig, Clock], Driver]
 ControllerFactory = Callable[[Rig], Controller]

@@ -26,12 +26,11 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 from drivers.base import Driver, DriverError
 from rtloop import __version__
 from rtloop.config import Rig
-from rtloop.control.base import Controller
 from rtloop.errors import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK
 from rtloop.jsonable import jsonable
 from rtloop.runtime.clock import Clock
@@ -41,6 +40,9 @@ from rtloop.runtime.rt import RealtimeSettings, switch_interval_for
 from rtloop.runtime.safety import Fault, Supervisor, Transition
 from rtloop.signals import Waveform
 from rtloop.telemetry.recorder import Recorder
+
+if TYPE_CHECKING:  # importing rtloop.control loads its numba kernels: only for the types here
+    from rtloop.control.base import Controller
 
 
 def _plain(obj: Any) -> Any:
@@ -303,6 +305,9 @@ class Daemon:
             cfg.safety, loop_cfg.period_s, self.driver.limits, on_transition=self._on_transition
         )
         self.driver.safe_state(self.supervisor.safe_v)
+        # one step compiles (or loads from numba's cache) the controller's kernels; reset() undoes it
+        with contextlib.suppress(Exception):  # a controller that fails here fails again on the tick
+            self.controller.step(reference.value(0.0), self.driver.measurement)
         self.controller.reset()
         self.supervisor.warm_up()
         self.jitter.warm_up()
@@ -342,6 +347,10 @@ class Daemon:
             for w in rt.apply():
                 self._warn(w)
             self.realtime = dict(rt.applied)
+            # bring the driver up to now: a simulated plant integrates the time since its last read,
+            # which here is the set-up (warm-up, mlockall); the loop's first read then covers one period
+            with contextlib.suppress(DriverError):  # the loop's own first read reports a failure
+                self.driver.read()
             self.result = loop.run()
         finally:
             rt.restore()
@@ -385,9 +394,13 @@ class Daemon:
             "overruns": jit["overruns"],
             "skipped_ticks": res.skipped,
             "faults": faults,
+            # x − reference (what the rig was asked to do) and the controller's own e = x − x_m (18),
+            # which differ by the reference model's lag behind the reference
             "tracking": {
                 "rmse_um": math.sqrt(res.tracking_sum_sq / n) if n else math.nan,
                 "mean_abs_um": res.tracking_sum_abs / n if n else math.nan,
+                "model_rmse_um": math.sqrt(res.model_sum_sq / n) if n else math.nan,
+                "model_mean_abs_um": res.model_sum_abs / n if n else math.nan,
                 "n_samples": n,
             },
             "record": str(self.record_path) if self.record_path is not None else None,
@@ -427,8 +440,13 @@ def summary_text(summary: dict[str, Any]) -> str:
         f"{summary['period_s']:g} s ({summary['clock']} clock), {summary['overruns']} overruns",
         f"  latency  {fig(summary['latency_us'])}",
         f"  compute  {fig(summary['compute_us'])}",
-        "  tracking rmse "
-        + ("-" if rmse is None or rmse != rmse else f"{rmse:.4g} µm, mean |e| {tr['mean_abs_um']:.4g} µm"),
+        "  tracking "
+        + (
+            "-"
+            if rmse is None or rmse != rmse
+            else f"x − reference rmse {rmse:.4g} µm (mean |·| {tr['mean_abs_um']:.4g} µm), "
+            f"e = x − x_m rmse {tr['model_rmse_um']:.4g} µm"
+        ),
     ]
     for f in summary["faults"]:
         lines.append(f"  fault {f['kind']} at t = {f['t_s']:.6f} s: {f['detail']}")

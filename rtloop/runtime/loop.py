@@ -27,14 +27,17 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from drivers.base import Driver, DriverError, DriverTimeout
-from rtloop.control.base import Controller
 from rtloop.runtime.clock import Clock
 from rtloop.runtime.jitter import JitterMonitor
 from rtloop.runtime.safety import ARMED, FAULT, RUNNING, STOPPED, Supervisor
 from rtloop.signals import Waveform
 from rtloop.telemetry.recorder import FLAG_LATE, FLAG_OVERRUN, STATUS_SHIFT, Recorder, append_tick
+
+if TYPE_CHECKING:  # importing rtloop.control loads its numba kernels: only for the types here
+    from rtloop.control.base import Controller
 
 
 @dataclass
@@ -62,9 +65,11 @@ class LoopResult:
     ended_by: str = ""
     t_end_s: float = 0.0
     stop_t_s: float | None = None
-    tracking_n: int = 0
+    tracking_n: int = 0  # running ticks with a finite x: x − reference and e = x − x_m summed over them
     tracking_sum_sq: float = 0.0
     tracking_sum_abs: float = 0.0
+    model_sum_sq: float = 0.0
+    model_sum_abs: float = 0.0
     notes: list[str] = field(default_factory=list)
 
 
@@ -142,6 +147,8 @@ class FixedRateLoop:
         n_track = 0
         sum_sq = 0.0
         sum_abs = 0.0
+        sum_sq_m = 0.0
+        sum_abs_m = 0.0
         ended_by = "stopped"
         tick_ns = 0
         latency = 0
@@ -183,13 +190,17 @@ class FixedRateLoop:
             t2 = perf()
             # ---- record
             x = m.x_um
+            x_m = ctrl.x_m_um
+            e = ctrl.e_um
             state = st[0]
             if state == RUNNING and sample_ok:
                 d = x - ref
-                if d == d:
+                if d == d and e == e:
                     n_track += 1
                     sum_sq += d * d
                     sum_abs += d if d >= 0.0 else -d
+                    sum_sq_m += e * e
+                    sum_abs_m += e if e >= 0.0 else -e
             flags = sup.flags + (m.status << STATUS_SHIFT) + late
             if rec is not None:
                 append_tick(
@@ -197,7 +208,7 @@ class FixedRateLoop:
                     ring_lengths,
                     ring_rs,
                     prev_compute_us, prev_flags, t_s, ref, x, m.f_n, u_raw, u,
-                    ctrl.x_m_um, ctrl.e_um, latency * 1e-3, flags,
+                    x_m, e, latency * 1e-3, flags,
                 )  # fmt: skip
             t3 = perf()
             compute = (t1 - t0) + (t3 - t2)
@@ -259,6 +270,7 @@ class FixedRateLoop:
         res.ended_by = ended_by
         res.t_end_s = (clock.now_ns() - origin) * 1e-9
         res.tracking_n, res.tracking_sum_sq, res.tracking_sum_abs = n_track, sum_sq, sum_abs
+        res.model_sum_sq, res.model_sum_abs = sum_sq_m, sum_abs_m
         if rec is not None:
             rec.flush(prev_compute_us, prev_flags)
         return res
