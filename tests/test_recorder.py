@@ -17,7 +17,7 @@ import pytest
 from rtloop.errors import BadInputError
 from rtloop.telemetry.recorder import COLUMNS, FLAG_OVERRUN, Recorder, TickRing, append_tick
 from rtloop.telemetry.recording import read_recording
-from tests.conftest import ROOT
+from tests.conftest import CONFIGS, ROOT
 
 
 def _tick(ring: TickRing | Recorder, k: int, prev_compute: float = 0.0, prev_flags: int = 0) -> None:
@@ -128,18 +128,22 @@ def test_unwritable_path_is_bad_input(tmp_path: Path) -> None:
 
 
 def test_sigkill_loses_at_most_the_last_block(tmp_path: Path) -> None:
-    rig = tmp_path / "rig.toml"
-    rig.write_text(
-        "[loop]\nperiod_s = 0.001\nstatus_interval_s = 0.1\nspin_s = 0.0001\n"
-        "[telemetry]\nblock_s = 0.05\n"
-        "[reference]\nkind = 'sine'\namplitude_um = 5.0\nfreq_hz = 2.0\noffset_um = 6.0\n"
-    )
+    """kill -9 of ``rtloop run`` on the sim rig: the recording reads back, torn tail or not, with every
+    tick up to at most one block (and the writer's poll) before the kill."""
     rec, status = tmp_path / "run.rtrec", tmp_path / "status.json"
+    args = [
+        "run", str(CONFIGS / "sim.toml"), "--record", str(rec),
+        "--set", "controller.kind='pid'", "--set", "controller.bias_v=40.0",
+        "--set", "loop.duration_s=60.0", "--set", "telemetry.block_s=0.05",
+        "--set", f"loop.status_file='{status}'", "--set", "loop.status_interval_s=0.1",
+    ]  # fmt: skip
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
     child = subprocess.Popen(
-        [sys.executable, str(ROOT / "tests" / "record_child.py"), str(rig), str(rec), str(status)],
+        [sys.executable, "-m", "rtloop", *args],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
+        env=env,
     )
     try:
         ticks_seen = 0
@@ -163,6 +167,5 @@ def test_sigkill_loses_at_most_the_last_block(tmp_path: Path) -> None:
     # the status file is written after the tick count it reports: a lower bound of what had run
     assert r.n_ticks >= ticks_seen - 2 * block
     assert r.n_ticks % block == 0
-    t = r.columns["t_s"]
-    assert np.all(np.diff(t) > 0)
+    assert np.all(np.diff(r.columns["t_s"]) > 0)
     assert r.header["rig"]["telemetry"]["block_s"] == 0.05

@@ -32,19 +32,17 @@ import time
 import tracemalloc
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from drivers.base import Driver, DriverError, DriverTimeout
 from rtloop.config import Rig, load_rig
+from rtloop.control.base import Controller
 from rtloop.runtime.clock import Clock, RealtimeClock, VirtualClock
 from rtloop.runtime.daemon import Daemon
 from rtloop.runtime.jitter import JitterMonitor
 from rtloop.runtime.loop import FixedRateLoop
 from rtloop.runtime.safety import Supervisor
 from rtloop.telemetry.recorder import Recorder
-
-if TYPE_CHECKING:  # importing rtloop.control loads its numba kernels: only for the types here
-    from rtloop.control.base import Controller
 
 DriverFactory = Callable[[Rig, Clock], Driver]
 ControllerFactory = Callable[[Rig], Controller]
@@ -357,14 +355,50 @@ def default_rig() -> Path | None:
     return p if p.is_file() else None
 
 
+BENCH_REFERENCE = [
+    "reference.kind='sine'",
+    "reference.amplitude_um=20.0",
+    "reference.offset_um=45.0",
+    "reference.freq_hz=5.0",
+]
+"""The benchmark's trajectory: a 20 µm, 5 Hz sine at mid-stroke of the simulated stack."""
+
+
+def identified_model(rig: Rig, out: Path) -> Path:
+    """A PI model of the rig's simulated plant, identified from 2 s of u = 50 + 50 sin(2π·5 t) V without
+    load — what ``rtloop simulate`` and ``rtloop identify`` do — written to ``out``."""
+    import numpy as np
+
+    from rtloop.identify.fit import FitOptions, identify
+    from rtloop.identify.modelfile import save_model
+    from rtloop.telemetry.tables import Trace
+    from sim_backends.plant import Plant
+
+    t = np.arange(20_000, dtype=np.float64) * 1e-4
+    u = np.asarray(50.0 + 50.0 * np.sin(2.0 * np.pi * 5.0 * t), dtype=np.float64)
+    sim = Plant(rig.config.plant, rig.base_dir).simulate(t, u, np.zeros_like(t))
+    fit = identify(
+        [Trace(t, u, sim["x_um"], None, "bench loop: simulated 5 Hz sine")], None, FitOptions(kind="pi")
+    )
+    save_model(out, fit.model, {"source": "rtloop bench loop", "metrics": dict(fit.metrics)})
+    return out
+
+
 def run(quick: bool = False) -> dict[str, Any]:
-    """``rtloop bench loop``: the figures of the issue on the simulated rig (``quick``: 2 s each)."""
+    """``rtloop bench loop``: the figures of the issue on the simulated rig (``quick``: 2 s each), the MRAC
+    of the rig file running on a model identified from the simulated plant."""
     from rtloop.cli import _build_controller, _build_driver  # the CLI is where concrete pieces are wired
 
     secs = 2.0 if quick else 30.0
+    rig_path = default_rig()
+    overrides = list(BENCH_REFERENCE)
+    rig = load_rig(rig_path, overrides)
+    model_dir = Path(tempfile.mkdtemp(prefix="rtloop-bench-model-"))
+    if rig.config.controller.kind in ("mrac", "feedforward") and not rig.config.controller.model:
+        overrides.append(f"controller.model='{identified_model(rig, model_dir / 'model.json')}'")
     bench = LoopBench(
-        default_rig(),
-        [],
+        rig_path,
+        overrides,
         _build_driver,
         _build_controller,
         seconds=secs,
@@ -372,7 +406,15 @@ def run(quick: bool = False) -> dict[str, Any]:
         alloc_ticks=5_000 if quick else 20_000,
         progress=lambda line: print(f"rtloop bench loop: {line}", file=sys.stderr, flush=True),
     )
-    return bench.run()
+    try:
+        out = bench.run()
+    finally:
+        for f in model_dir.iterdir():
+            f.unlink()
+        model_dir.rmdir()
+    out["controller"] = rig.config.controller.kind
+    out["reference"] = BENCH_REFERENCE
+    return out
 
 
 def format_text(r: dict[str, Any]) -> str:
