@@ -6,7 +6,10 @@ The protocol, as the DBC's comments state it: each tick ``read()`` sends ``SYNC`
 waits up to ``timeout_s`` for the ``FEEDBACK`` that carries that counter (mod 16), so an answer to an
 older SYNC that arrives late is recognised and dropped; ``write(volts)`` sends ``SETPOINT`` with a rolling
 counter. Every 8-byte frame ends in a checksum byte (:func:`frame_checksum`). The stage sends ``STATUS``
-every 100 ms; a latched fault there is a :class:`DeviceFault`.
+every 100 ms; a latched fault there is a :class:`DeviceFault`. ``open()`` leaves the stage's output
+disabled (ENABLE = 0, which also clears a latched fault) and the first ``write()`` enables it: an enabled
+stage that gets no SETPOINT for its watchdog time latches a fault, and the set-up between open and the
+loop's first tick may take that long. ``close()`` disables it again.
 
 Faults: no FEEDBACK in time → :class:`DriverTimeout`; a bus-off error frame or a failing python-can call
 → :class:`TransportError`; other error frames → :class:`DeviceFault` once more than ``error_frames_allowed``
@@ -407,6 +410,7 @@ class CanDriver(Driver):
         self.decoder: FrameDecoder | None = None
         self._sync_counter = 0
         self._sp_counter = 0
+        self._enabled = False  # the stage's output: off until the first write()
 
     @property
     def limits(self) -> HardwareLimits:
@@ -460,7 +464,9 @@ class CanDriver(Driver):
                     f"{self.where}: no FEEDBACK from the stage within {s.open_timeout_s:g} s "
                     "(is the node on the bus? rtloop virtual-device can)"
                 ) from None
-            self._send_setpoint(self._limits.clamp(0.0), enable=True)
+            # the output stays disabled until the first write(): enabled and left without setpoints (the
+            # set-up between open and the loop's first tick), the stage's watchdog would latch a fault
+            self._enabled = False
             self.decoder.error_bucket = 0
             self.is_open = True
         except BaseException:
@@ -468,6 +474,11 @@ class CanDriver(Driver):
             raise
 
     def close(self) -> None:
+        """Disable the stage's output (it would latch its watchdog fault once setpoints stop) and shut
+        the bus down."""
+        if self.bus is not None and self.is_open:
+            with contextlib.suppress(TransportError):
+                self._send_setpoint(self._limits.clamp(0.0), enable=False)
         bus, self.bus = self.bus, None
         self.is_open = False
         if bus is not None:
@@ -517,18 +528,21 @@ class CanDriver(Driver):
     def read(self) -> Measurement:
         if self.bus is None:
             raise TransportError(f"{self.where}: read before open")
-        self.measurement.t_s = self.context.now()
         self._exchange(time.monotonic() + self.s.timeout_s)
+        # dated when the FEEDBACK is in: the stage samples on SYNC, just before it answers
+        self.measurement.t_s = self.context.now()
         return self.measurement
 
     def write(self, volts: float) -> None:
         if self.bus is None:
             raise TransportError(f"{self.where}: write before open")
+        self._enabled = True
         self._send_setpoint(self._limits.clamp(volts), enable=True)
 
     def safe_state(self, safe_v: float = 0.0) -> None:
-        """SETPOINT ``safe_v`` (still enabled, so the stage holds it rather than dropping its output)."""
+        """SETPOINT ``safe_v`` at once; an enabled output stays enabled (it holds ``safe_v`` rather than
+        dropping to 0 V), a disabled one stays off."""
         if self.bus is None:
             return
         with contextlib.suppress(TransportError):
-            self._send_setpoint(self._limits.clamp(safe_v), enable=True)
+            self._send_setpoint(self._limits.clamp(safe_v), enable=self._enabled)

@@ -398,7 +398,6 @@ class GcsDriver(Driver):
         if self._desync:
             self.resync()
         m = self.measurement
-        m.t_s = self.context.now()
         self._send(self._query)
         deadline = time.monotonic() + self.s.timeout_s
         assert self.reader is not None
@@ -428,6 +427,9 @@ class GcsDriver(Driver):
         if failure is not None:
             raise DeviceReplyError(f"{self.s.url}: {failure}")
         _raise_gcs_error(self.s.url, fault)
+        # dated when the answer is in: the controller samples as it answers, so after a stalled round trip
+        # the request time would date a fresh sample to the start of the stall
+        m.t_s = self.context.now()
         m.x_um = x_um
         m.f_n = math.nan
         m.status = STATUS_NO_LOAD

@@ -161,10 +161,13 @@ def test_can_rig_tracks_and_a_vanished_node_is_exit_3(tmp_path: Path) -> None:
         assert s["outcome"] == "ok", (s["faults"], r.stderr[-2000:])
         assert error_um(rec, 1.0, 2.0) < 3.0
 
+        # the rig's own timeout (5 ms) and limit (3 in a row): every tick of the ramp to safe_v still
+        # waits for a FEEDBACK that will not come, so a long test timeout would stretch the ramp
         rec2 = tmp_path / "can_fault.rtrec"
+        fault_sets = [a for x in sets for a in ("--set", x)]
         run = subprocess.Popen(
-            [*_rtloop(), "run", str(CONFIGS / "rig-can.toml"), "--json", *REAL_CLOCK_MARGINS, *cli_sets,
-             "--duration", "20", "--record", str(rec2)],
+            [*_rtloop(), "run", str(CONFIGS / "rig-can.toml"), "--json", *fault_sets,
+             "--set", "loop.max_consecutive_overruns=0", "--duration", "20", "--record", str(rec2)],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(),
         )  # fmt: skip
         time.sleep(3.0)
