@@ -310,6 +310,22 @@ def test_reopen_clears_a_latched_node_fault(rig: Rig) -> None:
     assert rig.node.state == 2
 
 
+def test_output_is_enabled_by_the_first_write_only(rig: Rig) -> None:
+    rig.node.watchdog_s = 0.05
+    with rig.driver() as d:
+        time.sleep(0.2)  # set-up time between open and the loop: no fault, the output is off
+        d.read()
+        assert rig.node.state == 1  # READY
+        d.safe_state(10.0)  # before the first write: stays off
+        d.read()
+        assert rig.node.state == 1 and rig.node.clock.u_cmd_v == 0.0
+        d.write(30.0)
+        d.read()
+        assert rig.node.state == 2 and rig.node.clock.u_cmd_v == pytest.approx(30.0, abs=1e-3)
+    time.sleep(0.2)
+    assert rig.node.state == 1  # close disabled it: no watchdog fault after the run
+
+
 def test_missing_dbc_is_a_transport_error_naming_it(rig: Rig) -> None:
     with pytest.raises(TransportError, match=r"nope\.dbc: no such DBC file"):
         rig.driver(dbc="nope.dbc").open()
