@@ -255,6 +255,19 @@ def parse_window(text: str | None) -> tuple[float, float] | None:
     return (t0, t1)
 
 
+def _delay_arg(text: str) -> float | None:
+    """``--delay-s``: seconds ≥ 0, or ``auto`` (searched, None)."""
+    if text == "auto":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise BadInputError("--delay-s", text, "expected seconds >= 0 or 'auto'") from None
+    if not (math.isfinite(value) and 0.0 <= value < 1.0):
+        raise BadInputError("--delay-s", text, "expected seconds in [0, 1) or 'auto'")
+    return value
+
+
 def _cmd_identify(args: argparse.Namespace) -> int:
     from rtloop.identify.fit import FitOptions, identify
     from rtloop.identify.modelfile import save_model
@@ -271,6 +284,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         hidden=args.hidden,
         network_method=args.train,
         seed=args.seed,
+        input_delay_s=_delay_arg(args.delay_s),
     )
     res = identify(traces, window, opts)
     fit = {
@@ -285,6 +299,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
             "hidden": opts.hidden,
             "train": opts.network_method,
             "seed": opts.seed,
+            "delay_s": args.delay_s,
         },
         "selection": res.selection,
         "seconds": res.seconds,
@@ -295,6 +310,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         "model": res.model.kind,
         "out": str(args.out),
         "n_operators": res.model.n_operators,
+        "input_delay_s": res.model.input_delay_s,
         "metrics": dict(m),
         "selection": res.selection,
         "seconds": res.seconds,
@@ -305,6 +321,8 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         f"  fit: RMSE {m['rmse_um']:.4f} µm, mean |e| {m['mean_abs_um']:.4f} µm, "
         f"max |e| {m['max_abs_um']:.4f} µm, NRMSE {m['nrmse_pct']:.3f} %"
     )
+    if res.model.input_delay_s > 0:
+        text += f"\n  input delay {res.model.input_delay_s * 1e6:.0f} µs"
     if res.selection and "heldout_rmse_um" in res.selection:
         sc = res.selection["heldout_rmse_um"]
         text += "\n  chosen over " + ", ".join(f"{k}: {v:.4f} µm held out" for k, v in sc.items())
@@ -335,7 +353,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _add_identify(sub: Any) -> None:
-    from rtloop.identify.network import TRAIN_METHODS
+    from rtloop.identify import TRAIN_METHODS
 
     p = sub.add_parser("identify", help="identify a hysteresis model (pi, rdpi, crpi) from measured data")
     p.add_argument("data", nargs="+", help="CSV files (t_s, u_v, x_um[, f_n]) or native recordings")
@@ -362,6 +380,11 @@ def _add_identify(sub: Any) -> None:
         help="coupling-network training: lbfgs (default) or sdbp (the paper's)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the network initialisation")
+    p.add_argument(
+        "--delay-s",
+        default="0",
+        help="input delay of the model (s), or 'auto' to search it (whole samples up to 2 ms); default 0",
+    )
     p.add_argument("--window", help="fit window T0:T1 in seconds")
     p.add_argument("--out", required=True, help="model file to write (JSON)")
     _add_json(p)

@@ -230,9 +230,9 @@ class ReferenceModelConfig(Section):
     @model_validator(mode="after")
     def _proper(self) -> ReferenceModelConfig:
         if self.kind == "transfer_function":
-            from rtloop.control.reference import discretise
+            from rtloop.control.reference import check_transfer_function
 
-            discretise(self.num, self.den, 1e-3)  # raises ValueError with the reason
+            check_transfer_function(self.num, self.den)  # raises ValueError with the reason
         return self
 
 
@@ -249,7 +249,9 @@ class ControllerConfig(Section):
     k_s_n_per_um: float = Field(60.0, gt=0.0, description="stack stiffness k_s (N/µm), the paper's 60")
     mass_kg: float = Field(0.06, gt=0.0, description="equivalent mass m (kg) of the stage preset and (17)")
     damping_n_s_per_um: float = Field(0.0, ge=0.0, description="damping c (N·s/µm) of the stage preset")
-    lag_s: float = Field(0.0, ge=0.0, description="lag fed forward as τ·dx_m/dt (s): amplifier, sensor, ZOH")
+    lag_s: float = Field(
+        0.0, ge=0.0, description="lead added to the model's input delay and the half-period hold (s)"
+    )
     xdot_tau_s: float = Field(2e-4, ge=0.0, description="low-pass of the dx/dt estimate (s)")
     load_compensation: Literal["auto", "compliance", "none"] = Field(
         "auto", description="add F/k_s to H: auto = when the model has no load branch"

@@ -11,7 +11,8 @@ from hypothesis import strategies as st
 from scipy import signal
 
 from drivers.base import Measurement
-from rtloop.control import FeedforwardController, MracController, MracSettings, PidController, PidSettings
+from rtloop.control.mrac import FeedforwardController, MracController, MracSettings
+from rtloop.control.pid import PidController, PidSettings
 from rtloop.control.reference import PAPER_DEN, PAPER_NUM, discretise
 from rtloop.hysteresis import DeadZoneOutput, HysteresisModel, RateDependentPI
 
@@ -149,19 +150,23 @@ def test_stage_and_paper_presets_converge_on_their_own_design_models() -> None:
 
 
 def test_feedforward_inverts_the_plant_model_on_a_slow_sine() -> None:
-    """Stated error: the open-loop inverse on its own model, 1 Hz, tracks to within 1e-6 µm (exact inverse,
-    one sample of transport lag accounted for by tracking the delayed reference)."""
+    """Stated error: the open-loop inverse on its own model at 1 Hz puts the plant on the reference led by
+    the feedforward's lead τ (half a period of hold here) to within 1e-6 µm: the inverse is exact and the
+    cubic extrapolation x_m + τ ẋ_m + τ²/2 ẍ_m errs by O((ωτ)³)."""
     T = 1e-3
     model = _model(3)
     ff = FeedforwardController(model, MracSettings(period_s=T, reference_kind="trajectory"))
+    assert ff.lead_s == pytest.approx(T / 2)
     plant = HysteresisModel.from_dict(model.to_dict())
     m = Measurement()
-    ref = 10 + 8 * np.sin(2 * np.pi * 1.0 * np.arange(3000) * T)
+    t = np.arange(3000) * T
+    ref = 10 + 8 * np.sin(2 * np.pi * 1.0 * t)
     xs = []
     for n, r in enumerate(ref):
         m.t_s, m.x_um = n * T, 0.0
         xs.append(plant.step(ff.step(float(r), m), 0.0, T))
-    np.testing.assert_allclose(np.asarray(xs), ref, atol=1e-6)
+    led = 10 + 8 * np.sin(2 * np.pi * 1.0 * (t + T / 2))
+    np.testing.assert_allclose(np.asarray(xs)[4:], led[4:], atol=1e-6)  # from the 4th sample: the cubic
 
 
 @given(

@@ -305,3 +305,20 @@ def test_default_model_choice_is_reported(tmp_path: Path) -> None:
     assert res.returncode == 0, res.stderr
     obj = json.loads(res.stdout)
     assert obj["model"] == "rdpi" and obj["selection"]["chosen"] == "rdpi"
+
+
+def test_input_delay_is_found_and_applied() -> None:
+    """A rig that answers 0.6 ms late: --delay-s auto finds the delay to the sample and the model scores
+    far better with it than without."""
+    t, u = _multi_freq(3.0)
+    r = thresholds(u, 8)
+    w = np.r_[0.25, np.full(7, 0.02)]
+    truth = HysteresisModel("pi", RateDependentPI.classical(r, w, float(u[0])), input_delay_s=6e-4)
+    x = truth.simulate(t, u)
+    tr = _trace(t, u, x)
+    plain = identify([tr], None, FitOptions(kind="pi", n_operators=8, deadzones=0))
+    found = identify([tr], None, FitOptions(kind="pi", n_operators=8, deadzones=0, input_delay_s=None))
+    assert found.model.input_delay_s == pytest.approx(6e-4, abs=1e-9)
+    assert found.metrics["rmse_um"] < 1e-6 < 0.01 < plain.metrics["rmse_um"]
+    back = HysteresisModel.from_dict(found.model.to_dict())
+    assert back.input_delay_s == found.model.input_delay_s

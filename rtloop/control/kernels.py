@@ -28,7 +28,7 @@ C_KE = 3  # k_s/m in 1/s² (k_s in N/µm × 1e6 / m in kg)
 C_CM = 4  # c/m in 1/s
 C_FM = 5  # 1e6/m: F (N) → acceleration (µm/s²)
 C_KS = 6  # k_s (N/µm), for the compliance term F/k_s
-C_LAG = 7  # first-order lag of the quasi-static design model (s), compensated by τ·ẋ_m
+C_LEAD = 7  # lead τ (s): the model's input delay + half a period of hold + lag_s; H leads x_m by it
 C_TAUD = 8  # time constant of the ẋ estimate (s)
 C_LOADCOMP = 9  # 1: add F/k_s to the commanded strain (a model without a load branch)
 C_REFKIND = 10
@@ -40,9 +40,47 @@ C_HEADER = 16
 
 # controller state
 X_INIT, X_TPREV, X_XPREV, X_XDOT, X_I1, X_I2 = 0, 1, 2, 3, 4, 5
-X_RPREV, X_RDOT, X_RDDOT = 6, 7, 8
+X_NREFS = 6  # reference samples kept (up to 4) for the trajectory's derivatives
 X_XM, X_XMD, X_XMDD, X_E, X_E1, X_H, X_U = 9, 10, 11, 12, 13, 14, 15
-X_HEADER = 16
+X_R0, X_R1, X_R2, X_R3 = 16, 17, 18, 19  # the last four reference samples, newest first
+X_T0, X_T1, X_T2, X_T3 = 20, 21, 22, 23  # and their times
+X_HEADER = 24
+
+
+@numba.njit(cache=True)
+def trajectory_derivatives(cs: FloatArray, r: float, t: float) -> tuple[float, float]:
+    """ẋ_m and ẍ_m of a planned trajectory from its last four samples (non-uniform spacing allowed): the
+    derivatives at the newest sample of the cubic through them (Newton's divided differences), exact for
+    cubics, error O(T²) otherwise and without the half-sample lag of a plain difference."""
+    for i in range(3, 0, -1):
+        cs[X_R0 + i] = cs[X_R0 + i - 1]
+        cs[X_T0 + i] = cs[X_T0 + i - 1]
+    cs[X_R0] = r
+    cs[X_T0] = t
+    n = int(cs[X_NREFS]) + 1
+    if n > 4:
+        n = 4
+    cs[X_NREFS] = n
+    if n < 2:
+        return 0.0, 0.0
+    t0, t1 = cs[X_T0], cs[X_T1]
+    f01 = (cs[X_R0] - cs[X_R1]) / (t0 - t1)
+    if n == 2:
+        return f01, 0.0
+    t2 = cs[X_T2]
+    f12 = (cs[X_R1] - cs[X_R2]) / (t1 - t2)
+    f012 = (f01 - f12) / (t0 - t2)
+    d1 = f01 + f012 * (t0 - t1)
+    d2 = 2.0 * f012
+    if n == 3:
+        return d1, d2
+    t3 = cs[X_T3]
+    f23 = (cs[X_R2] - cs[X_R3]) / (t2 - t3)
+    f123 = (f12 - f23) / (t1 - t3)
+    f0123 = (f012 - f123) / (t0 - t3)
+    d1 += f0123 * (t0 - t1) * (t0 - t2)
+    d2 += 2.0 * f0123 * ((t0 - t1) + (t0 - t2))
+    return d1, d2
 
 
 @numba.njit(cache=True)
@@ -68,16 +106,7 @@ def mrac_step(
     # reference model: x_m, ẋ_m, ẍ_m
     if int(cp[C_REFKIND]) == REF_TRAJECTORY:
         xm = r
-        if first:
-            xmd = 0.0
-            xmdd = 0.0
-        else:
-            xmd_new = rate_update(r, cs[X_RPREV], cs[X_RDOT], dt, cp[C_TAUD])
-            xmdd = rate_update(xmd_new, cs[X_RDOT], cs[X_RDDOT], dt, cp[C_TAUD])
-            xmd = xmd_new
-        cs[X_RPREV] = r
-        cs[X_RDOT] = xmd
-        cs[X_RDDOT] = xmdd
+        xmd, xmdd = trajectory_derivatives(cs, r, t)
     else:
         xm = 0.0
         xmd = 0.0
@@ -116,8 +145,10 @@ def mrac_step(
     comp = Fv / cp[C_KS] if (cp[C_LOADCOMP] > 0.5 and have_f) else 0.0
     if preset == PRESET_QUASISTATIC:
         # x = H − F/k_s below the first resonance, dynamically extended: w = d²H/dt², a = −F̈/k_s, b = 1,
-        # so H = x_m + τ ẋ_m + F/k_s − (k + s)∫e − (1 + k s)∬e and the error obeys (30) exactly.
-        H = xm + cp[C_LAG] * xmd + comp - (k + s) * cs[X_I1] - (1.0 + k * s) * cs[X_I2]
+        # so H = x_m(t + τ) + F/k_s − (k + s)∫e − (1 + k s)∬e and the error obeys (30) exactly;
+        # x_m(t + τ) ≈ x_m + τ ẋ_m + τ²/2 ẍ_m leads the target by the rig's delay τ.
+        lead = cp[C_LEAD]
+        H = xm + lead * xmd + 0.5 * lead * lead * xmdd + comp - (k + s) * cs[X_I1] - (1.0 + k * s) * cs[X_I2]
     elif preset == PRESET_STAGE:
         # mass–spring–damper: a = −(k_s x + c ẋ + F)/m, b = k_s/m; (24) generalised
         a = -cp[C_KE] * x - cp[C_CM] * xdot - cp[C_FM] * Fv
@@ -126,7 +157,8 @@ def mrac_step(
         # the paper's (17): a = F/m, b = −K_E, so K_E H = e − k²e + k e1 + s e1 − ẍ_m + F/m (24)
         H = (e - k * k * e + k * e1 + s * e1 - xmdd + cp[C_FM] * Fv) / cp[C_KE]
     else:
-        H = xm + cp[C_LAG] * xmd + comp  # open-loop inverse feedforward
+        lead = cp[C_LEAD]
+        H = xm + lead * xmd + 0.5 * lead * lead * xmdd + comp  # open-loop inverse feedforward
 
     if H != H or abs(H) > 1e12:
         cs[X_XM], cs[X_XMD], cs[X_XMDD], cs[X_E], cs[X_E1], cs[X_H] = xm, xmd, xmdd, e, e1, H

@@ -24,17 +24,19 @@ F > 0 (N) pushes x down. Presets of the design model (``preset``):
   when the hysteresis model has no load branch of its own). The design model is this map dynamically
   extended twice, ẍ = Ḧ − F̈/k_s, i.e. a = −F̈/k_s, b = 1 with w = Ḧ; integrating the law twice gives
 
-      H = x_m + τ·ẋ_m + F/k_s − (k + s)·∫e dt − (1 + k s)·∬e dt²,
+      H = x_m(t + τ) + F/k_s − (k + s)·∫e dt − (1 + k s)·∬e dt²,
 
-  whose error obeys (30) exactly for that design model (ë + (k+s)ė + (1+ks)e = 0). τ (``lag_s``) feeds
-  forward the amplifier/sensor lag of the rig. The integrators are held while the output is beyond the
-  voltage limits (conditional integration), so they never wind up against the clamp.
+  whose error obeys (30) exactly for that design model (ë + (k+s)ė + (1+ks)e = 0). The lead τ is the
+  model's identified input delay (amplifier, sensor and conversion lag) plus half a period (the hold)
+  plus ``lag_s``; x_m(t + τ) ≈ x_m + τ ẋ_m + τ²/2 ẍ_m. The integrators are held while the output is
+  beyond the voltage limits (conditional integration), so they never wind up against the clamp.
 
 ẋ is estimated from the sampled x by a backward difference through a one-pole low-pass of time constant
 ``xdot_tau_s`` (exactly discretised for each tick's measured dt); the ``quasistatic`` law does not need it
-(its integrals replace ẋ), it is used for e1 (recorded) and by the other presets. dt is the time between
-successive measurements, so the controller sees the jitter that really happened; the reference model is
-advanced at the nominal period.
+(its integrals replace ẋ), it is used for e1 (recorded) and by the other presets. With the ``trajectory``
+reference, ẋ_m and ẍ_m are the derivatives of the cubic through the last four reference samples.
+dt is the time between successive measurements, so the controller sees the jitter that really happened;
+the reference model is advanced at the nominal period.
 """
 
 from __future__ import annotations
@@ -62,7 +64,7 @@ _PRESETS = {
 
 @dataclass
 class MracSettings:
-    """Gains k, s (1/s); k_s (N/µm), m (kg), c (N·s/µm) of the design model; lag τ (s); ẋ filter (s);
+    """Gains k, s (1/s); k_s (N/µm), m (kg), c (N·s/µm) of the design model; extra lead (s); ẋ filter (s);
     the reference model (transfer function num/den, or the trajectory itself); period T (s); voltage
     limits (V) for anti-windup; whether to add the compliance term F/k_s (None: when the model has no
     load branch)."""
@@ -98,6 +100,9 @@ class MracController:
             raise ValueError("gains k and s must be > 0")
         ref = discretise(st.num, st.den, st.period_s) if st.reference_kind == "transfer_function" else None
         n = ref.order if ref is not None else 0
+        # the lead of the feedforward: the model's input delay (identified with the hysteresis), half a
+        # period (the zero-order hold applies u over the coming period) and any lag the user adds
+        self.lead_s = model.input_delay_s + 0.5 * st.period_s + st.lag_s
         cp = np.zeros(CK.C_HEADER + n * n + 4 * n)
         cp[CK.C_PRESET] = _PRESETS[st.preset]
         cp[CK.C_K], cp[CK.C_S] = st.k, st.s
@@ -105,7 +110,7 @@ class MracController:
         cp[CK.C_CM] = st.damping_n_s_per_um * 1e6 / st.mass_kg
         cp[CK.C_FM] = 1e6 / st.mass_kg
         cp[CK.C_KS] = st.k_s_n_per_um
-        cp[CK.C_LAG] = st.lag_s
+        cp[CK.C_LEAD] = self.lead_s
         cp[CK.C_TAUD] = st.xdot_tau_s
         compliance = st.load_compliance if st.load_compliance is not None else model.h2 is None
         cp[CK.C_LOADCOMP] = 1.0 if compliance else 0.0

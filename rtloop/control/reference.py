@@ -18,7 +18,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import signal
 
 FloatArray = NDArray[np.float64]
 
@@ -61,13 +60,11 @@ class DiscreteReferenceModel:
         return out
 
 
-def discretise(
-    num: tuple[float, ...] | list[float], den: tuple[float, ...] | list[float], period_s: float
-) -> DiscreteReferenceModel:
-    """The discrete reference model of G(s) = num(s)/den(s) for sample period ``period_s``.
-
-    Raises ValueError unless G is strictly proper with relative degree ≥ 2, stable, and of order ≤ 8.
-    """
+def check_transfer_function(
+    num: tuple[float, ...] | list[float], den: tuple[float, ...] | list[float]
+) -> tuple[FloatArray, FloatArray]:
+    """num, den with leading zeros trimmed; ValueError unless G = num/den is strictly proper with relative
+    degree ≥ 2, stable, finite and of order ≤ 8 (numpy only: rig files are checked without scipy)."""
     num_a = np.atleast_1d(np.asarray(num, dtype=float))
     den_a = np.atleast_1d(np.asarray(den, dtype=float))
     num_a = np.trim_zeros(num_a, "f")
@@ -86,6 +83,17 @@ def discretise(
     poles = np.roots(den_a)
     if np.any(poles.real >= 0):
         raise ValueError(f"the reference model must be stable (poles {np.round(poles, 3).tolist()})")
+    return num_a, den_a
+
+
+def discretise(
+    num: tuple[float, ...] | list[float], den: tuple[float, ...] | list[float], period_s: float
+) -> DiscreteReferenceModel:
+    """The discrete reference model of G(s) = num(s)/den(s) for sample period ``period_s``
+    (checked by :func:`check_transfer_function`)."""
+    from scipy import signal
+
+    num_a, den_a = check_transfer_function(num, den)
     A, B, C, D = signal.tf2ss(num_a, den_a)
     Ad, Bd, _, _, _ = signal.cont2discrete((A, B, C, D), period_s, method="zoh")
     Cv = np.asarray(C, dtype=float).reshape(-1)

@@ -37,7 +37,12 @@ MODEL_KINDS: tuple[ModelKind, ...] = ("pi", "rdpi", "crpi")
 class HysteresisModel:
     """A CRPI-family model. ``h1`` the voltage branch, ``output`` S, ``h2`` the load branch (crpi),
     ``coupling`` Λ (crpi, optional), ``offset_um``. ``inverse_iterations`` and ``inverse_tol_v`` tune the
-    fixed point that resolves Λ's dependence on u in the inverse."""
+    fixed point that resolves Λ's dependence on u in the inverse.
+
+    ``input_delay_s`` d: the measured displacement answers the inputs d seconds late (amplifier, sensor
+    and conversion lag lumped into a transport delay), z(t) = CRPI[u(t − d), F(t − d)]. ``simulate``
+    applies it; the streaming ``step`` and the inverse are the undelayed CRPI, and a controller leads its
+    target by d instead (``rtloop.control.mrac``)."""
 
     kind: ModelKind
     h1: RateDependentPI
@@ -47,6 +52,7 @@ class HysteresisModel:
     offset_um: float = 0.0
     inverse_iterations: int = 4
     inverse_tol_v: float = 1e-6
+    input_delay_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.kind not in MODEL_KINDS:
@@ -60,6 +66,9 @@ class HysteresisModel:
         if self.inverse_iterations < 1:
             raise HysteresisError("inverse_iterations must be >= 1")
         self.offset_um = float(self.offset_um)
+        self.input_delay_s = float(self.input_delay_s)
+        if not (self.input_delay_s >= 0.0 and self.input_delay_s < 1.0):
+            raise HysteresisError("input_delay_s must be in [0, 1) s")
         self._p, self._s = self.pack()
 
     # ------------------------------------------------------------------------------------ packing
@@ -129,6 +138,8 @@ class HysteresisModel:
         f = np.zeros_like(u) if f_n is None else np.ascontiguousarray(f_n, dtype=float)
         if f.shape != u.shape:
             raise HysteresisError("f_n must have the same length as u_v")
+        if self.input_delay_s > 0.0:
+            u, f = delayed(t, u, self.input_delay_s), delayed(t, f, self.input_delay_s)
         p, s = self.pack()
         out = np.empty_like(u)
         K.crpi_batch(p, s, t, u, f, out)
@@ -162,6 +173,7 @@ class HysteresisModel:
             "offset_um": self.offset_um,
             "inverse_iterations": self.inverse_iterations,
             "inverse_tol_v": self.inverse_tol_v,
+            "input_delay_s": self.input_delay_s,
         }
 
     @classmethod
@@ -176,6 +188,7 @@ class HysteresisModel:
             offset_um=float(d.get("offset_um", 0.0)),
             inverse_iterations=int(d.get("inverse_iterations", 4)),
             inverse_tol_v=float(d.get("inverse_tol_v", 1e-6)),
+            input_delay_s=float(d.get("input_delay_s", 0.0)),
         )
 
 
@@ -217,6 +230,12 @@ class InverseHysteresis:
         out = np.empty_like(z)
         K.crpi_inverse_batch(p, s, t, z, f, out)
         return out
+
+
+def delayed(t: FloatArray, x: FloatArray, delay_s: float) -> FloatArray:
+    """x(t − delay) by linear interpolation between samples; the first value before the record starts."""
+    out = np.interp(t - delay_s, t, x, left=float(x[0]))
+    return np.asarray(out, dtype=float)
 
 
 def _signals(t_s: ArrayLike, x: ArrayLike) -> tuple[FloatArray, FloatArray]:

@@ -56,6 +56,8 @@ class FitOptions:
     network_method: TrainMethod = "lbfgs"
     network_iterations: int = 400
     seed: int = 0
+    input_delay_s: float | None = 0.0  # None: searched (see ``search_delay``)
+    max_delay_s: float = 2e-3
     max_refine_rows: int = 10_000
     max_network_rows: int = 8_000
 
@@ -155,6 +157,10 @@ class _Problem:
         self.x = np.concatenate([d.x for d in designs])
         self.u = np.concatenate([d.u for d in designs])
         self.f = np.concatenate([d.f for d in designs])
+
+    def min_slope(self) -> float:
+        """The lower bound on the cumulative weights: the smallest slope (µm/V) the inverse divides by."""
+        return 1e-4 * (float(np.ptp(self.x)) or 1.0) / (float(np.ptp(self.u)) or 1.0)
 
     def linear(self, eps: float, target: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Stage 2: bounded least squares (12) with S = identity, fitting ``target`` (µm)."""
@@ -292,6 +298,9 @@ def _prepare(
         r2 = thresholds(np.concatenate([tr.load() for tr in traces]), opts.n_load_operators, f0)
     designs: list[_Design] = []
     rates_u, rates_f = [], []
+    delay = opts.input_delay_s or 0.0
+    if delay > 0.0:
+        traces = [_delayed_trace(tr, delay) for tr in traces]
     for tr in traces:
         rows = np.flatnonzero(tr.window_mask(window)).astype(np.int64)
         ru = _lagged(tr.t_s, tr.u_v, opts.rate_tau_s)
@@ -315,6 +324,30 @@ def _prepare(
     return designs, r1, u0, r2, f0, ud, fd
 
 
+def _delayed_trace(tr: Trace, delay_s: float) -> Trace:
+    from rtloop.hysteresis.model import delayed
+
+    f = None if tr.f_n is None else delayed(tr.t_s, tr.f_n, delay_s)
+    return Trace(tr.t_s, delayed(tr.t_s, tr.u_v, delay_s), tr.x_um, f, tr.source, tr.extra)
+
+
+def search_delay(traces: list[Trace], window: Window | None, opts: FitOptions, kind: ModelKind) -> float:
+    """The input delay d (s, a whole number of samples up to ``max_delay_s``) that minimises the fit
+    error of the weights' least-squares stage: a one-dimensional alignment of x against u (and F)."""
+    dt = min(tr.dt_s for tr in traces)
+    steps = max(0, round(opts.max_delay_s / dt))
+    best, best_err = 0.0, np.inf
+    for j in range(steps + 1):
+        o = FitOptions(**{**opts.__dict__, "input_delay_s": j * dt, "deadzones": 0, "hidden": 0})
+        designs, r1, _, r2, _, ud, fd = _prepare(traces, window, o, kind)
+        prob = _Problem(designs, kind, r1, r2, ud, fd)
+        th1, th2 = prob.linear(prob.min_slope(), prob.x)
+        err = float(np.mean((prob.predict(th1, DeadZoneOutput.identity(), th2) - prob.x) ** 2))
+        if err < best_err:
+            best, best_err = j * dt, err
+    return best
+
+
 def _fit_kind(
     traces: list[Trace], window: Window | None, opts: FitOptions, kind: ModelKind, stages: dict[str, float]
 ) -> HysteresisModel:
@@ -322,9 +355,7 @@ def _fit_kind(
     designs, r1, u0, r2, f0, ud, fd = _prepare(traces, window, opts, kind)
     prob = _Problem(designs, kind, r1, r2, ud, fd)
     stages["operators_s"] = time.perf_counter() - t0
-    u_span = float(np.ptp(prob.u)) or 1.0
-    x_span = float(np.ptp(prob.x)) or 1.0
-    eps = 1e-4 * x_span / u_span  # the smallest cumulative slope the inverse will have to divide by
+    eps = prob.min_slope()
     # With a coupling network the fit alternates: the linear part and S on x − Λ, then Λ on the residual
     # (block coordinate descent on the joint objective), because H2's load operators and Λ can each
     # explain part of the same cross-coupled motion.
@@ -368,7 +399,7 @@ def _fit_kind(
         m = theta2[1 + n2 : 1 + 2 * n2] / prob.fd_scale
         q = theta2[1 + 2 * n2 : 1 + 3 * n2] / prob.fd_scale
         h2 = RateDependentPI(r2, c, m, f0, opts.rate_tau_s, fd, q)
-    model = HysteresisModel(kind, h1, S, h2, net, offset)
+    model = HysteresisModel(kind, h1, S, h2, net, offset, input_delay_s=opts.input_delay_s or 0.0)
     model.check_invertible()
     return model
 
@@ -398,7 +429,8 @@ def identify(
 
     With ``options.kind`` None the model is chosen: ``crpi`` when a trace carries a load, else the
     better of ``pi`` and ``rdpi`` on the last 30 % of the window after fitting both on the first 70 %
-    (``rdpi`` must be at least 2 % better to earn its extra parameters).
+    (``rdpi`` must be at least 2 % better to earn its extra parameters). With ``options.input_delay_s``
+    None the input delay is searched first (:func:`search_delay`); the default 0 fits the data as it is.
     """
     opts = options or FitOptions()
     if not traces:
@@ -417,6 +449,11 @@ def identify(
         )
     if kind is not None and kind not in MODEL_KINDS:
         raise BadInputError("identify", "--model", f"expected one of {', '.join(MODEL_KINDS)}, got {kind!r}")
+    if opts.input_delay_s is None:
+        search_kind: ModelKind = kind or ("crpi" if has_load else "rdpi")
+        opts = FitOptions(
+            **{**opts.__dict__, "input_delay_s": search_delay(traces, window, opts, search_kind)}
+        )
     if kind is None:
         if has_load:
             kind = "crpi"

@@ -17,10 +17,11 @@ from numpy.typing import NDArray
 from scipy.optimize import minimize
 
 from rtloop.hysteresis.coupling import CouplingNetwork
+from rtloop.identify import TRAIN_METHODS
 
 FloatArray = NDArray[np.float64]
 TrainMethod = Literal["lbfgs", "sdbp"]
-TRAIN_METHODS: tuple[TrainMethod, ...] = ("lbfgs", "sdbp")
+assert set(TRAIN_METHODS) == {"lbfgs", "sdbp"}  # the one list, in rtloop.identify, must name TrainMethod
 
 
 def initial_network(
