@@ -156,6 +156,21 @@ def _build_controller(rig: Rig) -> Controller:
         raise BadInputError(source, "controller", str(exc)) from None
 
 
+def run_rig(rig: Rig, record_path: Path | None = None, quiet: bool = False) -> tuple[dict[str, Any], int]:
+    """One run of ``rig`` as ``rtloop run`` does it: clock, driver, controller, daemon. ``quiet``: no
+    status stream and no signal handlers (for runs inside tune and bench workers)."""
+    from rtloop.runtime.daemon import Daemon  # after the rig file is known good: numba
+
+    clock = _build_clock(rig)
+    driver = _build_driver(rig, clock)
+    controller = _build_controller(rig)
+    if quiet:
+        return Daemon(
+            rig, driver, controller, clock, record_path=record_path, stream=None, install_signals=False
+        ).run()
+    return Daemon(rig, driver, controller, clock, record_path=record_path).run()
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from rtloop.config import load_rig, resolve_path
 
@@ -163,17 +178,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.duration is not None:
         overrides.append(f"loop.duration_s={args.duration!r}")
     rig = load_rig(args.rig, overrides)
-    from rtloop.runtime.daemon import Daemon, summary_text  # after the rig file is known good: numba
+    from rtloop.runtime.daemon import summary_text
 
     record: Path | None = None
     if args.record is not None:
         record = Path(args.record)  # on the command line: relative to the working directory
     elif rig.config.telemetry.record:
         record = resolve_path(rig.base_dir, rig.config.telemetry.record)  # in the rig file: to the file
-    clock = _build_clock(rig)
-    driver = _build_driver(rig, clock)
-    controller = _build_controller(rig)
-    summary, code = Daemon(rig, driver, controller, clock, record_path=record).run()
+    summary, code = run_rig(rig, record)
     emit(args, summary, summary_text(summary))
     return code
 
@@ -608,6 +620,81 @@ def _add_simulate(sub: Any) -> None:
     p.set_defaults(handler=_cmd_simulate)
 
 
+# =========================================================================================== tune
+def _grid_arg(text: str | None, name: str, default: tuple[float, ...]) -> tuple[float, ...]:
+    """``A:B:STEP`` (inclusive of B) → the grid; None → ``default``."""
+    if text is None:
+        return default
+    try:
+        a, b, step = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise BadInputError(name, text, "expected START:STOP:STEP, e.g. 5:50:5") from None
+    if not (step > 0 and b >= a > 0):
+        raise BadInputError(name, text, "expected 0 < START <= STOP and STEP > 0")
+    n = math.floor((b - a) / step + 1e-9) + 1
+    if n > 10_000:
+        raise BadInputError(name, text, f"{n} values is too many (at most 10000)")
+    return tuple(round(a + i * step, 10) for i in range(n))
+
+
+def _cmd_tune(args: argparse.Namespace) -> int:
+    from concurrent.futures import ProcessPoolExecutor
+
+    from rtloop.config import load_rig
+    from rtloop.control.tune import PAPER_K_GRID, PAPER_S_GRID, tune
+
+    ks = _grid_arg(args.k_grid, "--k-grid", PAPER_K_GRID)
+    ss = _grid_arg(args.s_grid, "--s-grid", PAPER_S_GRID)
+    rig = load_rig(args.rig, args.overrides)  # bad input is found here, before any worker starts
+    if rig.config.controller.model is None:
+        raise BadInputError(str(args.rig), "controller.model", "tuning the MRAC needs its hysteresis model")
+    _build_controller(rig)  # the model file loads and is invertible
+    workers = args.workers or None
+    total = len(ks) * len(ss) + (0 if args.no_refine else 171)
+    from tqdm import tqdm
+
+    with (
+        ProcessPoolExecutor(max_workers=workers) as ex,
+        tqdm(
+            total=total,
+            desc="tune",
+            unit="pair",
+            disable=args.json or not sys.stderr.isatty(),
+            file=sys.stderr,
+        ) as bar,
+    ):
+        res = tune(
+            str(args.rig),
+            run_rig,
+            args.overrides,
+            ks,
+            ss,
+            refine=not args.no_refine,
+            executor=ex,
+            progress=bar.update,
+        )
+    obj = res.summary()
+    text = (
+        f"best k = {res.k:g}, s = {res.s:g}: settling {res.settling_s * 1e3:.2f} ms, overshoot "
+        f"{res.overshoot_pct:.2f} % ({res.stable} of {res.evaluated} pairs stable)\n"
+        "  the paper found k = 21, s = 2.8: 0.02 s settling, 0.8 % overshoot"
+    )
+    emit(args, obj, text)
+    return EXIT_OK
+
+
+def _add_tune(sub: Any) -> None:
+    p = sub.add_parser("tune", help="the paper's step-response search for the MRAC gains k and s")
+    p.add_argument("rig", help="rig file (TOML) of the simulated rig to tune on")
+    p.add_argument("--k-grid", metavar="A:B:STEP", help="k grid (default the paper's 5:50:5)")
+    p.add_argument("--s-grid", metavar="A:B:STEP", help="s grid (default the paper's 0.1:10:0.1)")
+    p.add_argument("--no-refine", action="store_true", help="skip the finer grid around the best pair")
+    p.add_argument("--workers", type=int, default=0, help="worker processes (default: one per core)")
+    _add_set(p)
+    _add_json(p)
+    p.set_defaults(handler=_cmd_tune)
+
+
 # =========================================================================================== bench
 BENCH_SUBJECTS: dict[str, str] = {
     "hysteresis": "rtloop.bench.hysteresis",
@@ -635,11 +722,12 @@ def _add_bench(sub: Any) -> None:
 
 # =========================================================================================== main
 COMMANDS: list[Callable[[Any], None]] = [
+    _add_run,
     _add_config,
     _add_identify,
     _add_simulate,
+    _add_tune,
     _add_bench,
-    _add_run,
     _add_export,
     _add_report,
 ]

@@ -252,6 +252,9 @@ class ControllerConfig(Section):
     lag_s: float = Field(
         0.0, ge=0.0, description="lead added to the model's input delay and the half-period hold (s)"
     )
+    lead: bool = Field(
+        True, description="lead the target by the rig's delay; off for references with jumps (steps)"
+    )
     xdot_tau_s: float = Field(2e-4, ge=0.0, description="low-pass of the dx/dt estimate (s)")
     load_compensation: Literal["auto", "compliance", "none"] = Field(
         "auto", description="add F/k_s to H: auto = when the model has no load branch"
@@ -373,8 +376,16 @@ def format_validation_error(source: str, err: ValidationError, prefix: str = "")
     return BadInputError(source, where, expected)
 
 
-def load_rig(path: str | Path | None, overrides: list[str] | None = None) -> Rig:
-    """Read, merge ``--set`` overrides into, and validate a rig file (``None``: all defaults)."""
+def load_rig(
+    path: str | Path | None,
+    overrides: list[str] | None = None,
+    replace: dict[str, Any] | None = None,
+) -> Rig:
+    """Read, merge ``--set`` overrides into, and validate a rig file (``None``: all defaults).
+
+    ``replace``: whole sections (top-level keys) that replace the file's before the overrides apply, for
+    callers that swap a section of another kind in (tune's step reference).
+    """
     overrides = overrides or []
     source = str(path) if path is not None else "<defaults>"
     tree: dict[str, Any] = {}
@@ -391,6 +402,8 @@ def load_rig(path: str | Path | None, overrides: list[str] | None = None) -> Rig
             tree = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
             raise BadInputError(source, None, f"TOML syntax error: {exc}") from None
+    if replace:
+        tree.update(replace)
     tree = apply_overrides(tree, overrides)
     try:
         config = RigConfig.model_validate(tree)

@@ -37,6 +37,10 @@ class BadInputError(RtloopError):
         parts.append(expected)
         super().__init__(": ".join(parts))
 
+    def __reduce__(self) -> tuple[type[BadInputError], tuple[str, str | None, str]]:
+        # picklable with its three fields, so it crosses a process pool intact
+        return (type(self), (self.source, self.where, self.expected))
+
 
 class RunFault(RtloopError):
     """A run ended on a latched safety fault or a driver failure (exit 3)."""

@@ -212,3 +212,40 @@ def test_pid_anti_windup_and_derivative_on_measurement() -> None:
     pid.step(0.0, m)
     m.t_s = 1e-3
     assert pid.step(5.0, m) == pytest.approx(5.0, rel=1e-12)  # K_p·e only: x did not move
+
+
+def test_step_metrics_settling_and_overshoot() -> None:
+    from rtloop.control.tune import StepTest, step_metrics
+
+    test = StepTest(x0_um=0.0, step_um=10.0, t_step_s=0.1, duration_s=1.0)
+    t = np.arange(0, 1.05, 1e-3)
+    x = np.where(t < 0.1, 0.0, 10.0 * (1 - np.exp(-(t - 0.1) / 0.05)))
+    x[t >= 1.0] = 0.0  # the ramp-down after the run must not count
+    settling, overshoot, _ = step_metrics(t, x, test)
+    assert settling == pytest.approx(0.05 * math.log(50), abs=2e-3)  # into ±2 % of 10 µm
+    assert overshoot == 0.0
+    x2 = x + np.where(t >= 0.1, 1.5 * np.exp(-(t - 0.1) / 0.2) * np.sin(30 * (t - 0.1)), 0.0)
+    assert 2.0 < step_metrics(t, x2, test)[1] < 10.0  # a ringing response overshoots
+
+
+def test_tune_finds_a_stable_pair_on_the_default_rig() -> None:
+    from tests.conftest import CONFIGS, run_cli
+
+    r = run_cli(
+        "tune",
+        str(CONFIGS / "sim.toml"),
+        "--k-grid",
+        "5:50:45",
+        "--s-grid",
+        "0.1:10:9.9",
+        "--no-refine",
+        "--json",
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr
+    import json
+
+    obj = json.loads(r.stdout)
+    assert obj["evaluated"] == 4 and obj["stable"] >= 1
+    assert obj["k"] in (5.0, 50.0) and obj["s"] in (0.1, 10.0)
+    assert 0.0 <= obj["settling_s"] < 2.0 and obj["overshoot_pct"] >= 0.0

@@ -20,6 +20,7 @@ def mrac_settings(cfg: ControllerConfig, period_s: float, u_min_v: float, u_max_
         mass_kg=cfg.mass_kg,
         damping_n_s_per_um=cfg.damping_n_s_per_um,
         lag_s=cfg.lag_s,
+        lead=cfg.lead,
         xdot_tau_s=cfg.xdot_tau_s,
         reference_kind=rm.kind,
         num=list(rm.num),
