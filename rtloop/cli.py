@@ -156,6 +156,21 @@ def _build_controller(rig: Rig) -> Controller:
         raise BadInputError(source, "controller", str(exc)) from None
 
 
+def run_rig(rig: Rig, record_path: Path | None = None, quiet: bool = False) -> tuple[dict[str, Any], int]:
+    """One run of ``rig`` as ``rtloop run`` does it: clock, driver, controller, daemon. ``quiet``: no
+    status stream and no signal handlers (for runs inside tune and bench workers)."""
+    from rtloop.runtime.daemon import Daemon  # after the rig file is known good: numba
+
+    clock = _build_clock(rig)
+    driver = _build_driver(rig, clock)
+    controller = _build_controller(rig)
+    if quiet:
+        return Daemon(
+            rig, driver, controller, clock, record_path=record_path, stream=None, install_signals=False
+        ).run()
+    return Daemon(rig, driver, controller, clock, record_path=record_path).run()
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from rtloop.config import load_rig, resolve_path
 
@@ -163,17 +178,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.duration is not None:
         overrides.append(f"loop.duration_s={args.duration!r}")
     rig = load_rig(args.rig, overrides)
-    from rtloop.runtime.daemon import Daemon, summary_text  # after the rig file is known good: numba
+    from rtloop.runtime.daemon import summary_text
 
     record: Path | None = None
     if args.record is not None:
         record = Path(args.record)  # on the command line: relative to the working directory
     elif rig.config.telemetry.record:
         record = resolve_path(rig.base_dir, rig.config.telemetry.record)  # in the rig file: to the file
-    clock = _build_clock(rig)
-    driver = _build_driver(rig, clock)
-    controller = _build_controller(rig)
-    summary, code = Daemon(rig, driver, controller, clock, record_path=record).run()
+    summary, code = run_rig(rig, record)
     emit(args, summary, summary_text(summary))
     return code
 
@@ -255,6 +267,19 @@ def parse_window(text: str | None) -> tuple[float, float] | None:
     return (t0, t1)
 
 
+def _delay_arg(text: str) -> float | None:
+    """``--delay-s``: seconds ≥ 0, or ``auto`` (searched, None)."""
+    if text == "auto":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise BadInputError("--delay-s", text, "expected seconds >= 0 or 'auto'") from None
+    if not (math.isfinite(value) and 0.0 <= value < 1.0):
+        raise BadInputError("--delay-s", text, "expected seconds in [0, 1) or 'auto'")
+    return value
+
+
 def _cmd_identify(args: argparse.Namespace) -> int:
     from rtloop.identify.fit import FitOptions, identify
     from rtloop.identify.modelfile import save_model
@@ -271,6 +296,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         hidden=args.hidden,
         network_method=args.train,
         seed=args.seed,
+        input_delay_s=_delay_arg(args.delay_s),
     )
     res = identify(traces, window, opts)
     fit = {
@@ -285,6 +311,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
             "hidden": opts.hidden,
             "train": opts.network_method,
             "seed": opts.seed,
+            "delay_s": args.delay_s,
         },
         "selection": res.selection,
         "seconds": res.seconds,
@@ -295,6 +322,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         "model": res.model.kind,
         "out": str(args.out),
         "n_operators": res.model.n_operators,
+        "input_delay_s": res.model.input_delay_s,
         "metrics": dict(m),
         "selection": res.selection,
         "seconds": res.seconds,
@@ -305,6 +333,8 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         f"  fit: RMSE {m['rmse_um']:.4f} µm, mean |e| {m['mean_abs_um']:.4f} µm, "
         f"max |e| {m['max_abs_um']:.4f} µm, NRMSE {m['nrmse_pct']:.3f} %"
     )
+    if res.model.input_delay_s > 0:
+        text += f"\n  input delay {res.model.input_delay_s * 1e6:.0f} µs"
     if res.selection and "heldout_rmse_um" in res.selection:
         sc = res.selection["heldout_rmse_um"]
         text += "\n  chosen over " + ", ".join(f"{k}: {v:.4f} µm held out" for k, v in sc.items())
@@ -335,7 +365,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _add_identify(sub: Any) -> None:
-    from rtloop.identify.network import TRAIN_METHODS
+    from rtloop.identify import TRAIN_METHODS
 
     p = sub.add_parser("identify", help="identify a hysteresis model (pi, rdpi, crpi) from measured data")
     p.add_argument("data", nargs="+", help="CSV files (t_s, u_v, x_um[, f_n]) or native recordings")
@@ -362,6 +392,11 @@ def _add_identify(sub: Any) -> None:
         help="coupling-network training: lbfgs (default) or sdbp (the paper's)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the network initialisation")
+    p.add_argument(
+        "--delay-s",
+        default="0",
+        help="input delay of the model (s), or 'auto' to search it (whole samples up to 2 ms); default 0",
+    )
     p.add_argument("--window", help="fit window T0:T1 in seconds")
     p.add_argument("--out", required=True, help="model file to write (JSON)")
     _add_json(p)
@@ -583,6 +618,81 @@ def _add_simulate(sub: Any) -> None:
     _add_set(p)
     _add_json(p)
     p.set_defaults(handler=_cmd_simulate)
+
+
+# =========================================================================================== tune
+def _grid_arg(text: str | None, name: str, default: tuple[float, ...]) -> tuple[float, ...]:
+    """``A:B:STEP`` (inclusive of B) → the grid; None → ``default``."""
+    if text is None:
+        return default
+    try:
+        a, b, step = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise BadInputError(name, text, "expected START:STOP:STEP, e.g. 5:50:5") from None
+    if not (step > 0 and b >= a > 0):
+        raise BadInputError(name, text, "expected 0 < START <= STOP and STEP > 0")
+    n = math.floor((b - a) / step + 1e-9) + 1
+    if n > 10_000:
+        raise BadInputError(name, text, f"{n} values is too many (at most 10000)")
+    return tuple(round(a + i * step, 10) for i in range(n))
+
+
+def _cmd_tune(args: argparse.Namespace) -> int:
+    from concurrent.futures import ProcessPoolExecutor
+
+    from rtloop.config import load_rig
+    from rtloop.control.tune import PAPER_K_GRID, PAPER_S_GRID, tune
+
+    ks = _grid_arg(args.k_grid, "--k-grid", PAPER_K_GRID)
+    ss = _grid_arg(args.s_grid, "--s-grid", PAPER_S_GRID)
+    rig = load_rig(args.rig, args.overrides)  # bad input is found here, before any worker starts
+    if rig.config.controller.model is None:
+        raise BadInputError(str(args.rig), "controller.model", "tuning the MRAC needs its hysteresis model")
+    _build_controller(rig)  # the model file loads and is invertible
+    workers = args.workers or None
+    total = len(ks) * len(ss) + (0 if args.no_refine else 171)
+    from tqdm import tqdm
+
+    with (
+        ProcessPoolExecutor(max_workers=workers) as ex,
+        tqdm(
+            total=total,
+            desc="tune",
+            unit="pair",
+            disable=args.json or not sys.stderr.isatty(),
+            file=sys.stderr,
+        ) as bar,
+    ):
+        res = tune(
+            str(args.rig),
+            run_rig,
+            args.overrides,
+            ks,
+            ss,
+            refine=not args.no_refine,
+            executor=ex,
+            progress=bar.update,
+        )
+    obj = res.summary()
+    text = (
+        f"best k = {res.k:g}, s = {res.s:g}: settling {res.settling_s * 1e3:.2f} ms, overshoot "
+        f"{res.overshoot_pct:.2f} % ({res.stable} of {res.evaluated} pairs stable)\n"
+        "  the paper found k = 21, s = 2.8: 0.02 s settling, 0.8 % overshoot"
+    )
+    emit(args, obj, text)
+    return EXIT_OK
+
+
+def _add_tune(sub: Any) -> None:
+    p = sub.add_parser("tune", help="the paper's step-response search for the MRAC gains k and s")
+    p.add_argument("rig", help="rig file (TOML) of the simulated rig to tune on")
+    p.add_argument("--k-grid", metavar="A:B:STEP", help="k grid (default the paper's 5:50:5)")
+    p.add_argument("--s-grid", metavar="A:B:STEP", help="s grid (default the paper's 0.1:10:0.1)")
+    p.add_argument("--no-refine", action="store_true", help="skip the finer grid around the best pair")
+    p.add_argument("--workers", type=int, default=0, help="worker processes (default: one per core)")
+    _add_set(p)
+    _add_json(p)
+    p.set_defaults(handler=_cmd_tune)
 
 
 # =========================================================================================== bench
@@ -834,11 +944,12 @@ def _add_virtual_device(sub: Any) -> None:
 
 # =========================================================================================== main
 COMMANDS: list[Callable[[Any], None]] = [
+    _add_run,
     _add_config,
     _add_identify,
     _add_simulate,
+    _add_tune,
     _add_bench,
-    _add_run,
     _add_export,
     _add_report,
     _add_virtual_device,
