@@ -13,8 +13,9 @@ For each driver:
   deadline: a *long tick* when it started on time (read + write took longer than the period), a *late
   wake* when the loop itself was scheduled late. The same loop with no driver runs at every rate first,
   so the overruns the machine causes on its own (a shared VM stalls for tens of ms) are measured in the
-  same run. Reported: the highest rate whose tick p99 fits the period ("sustained") and the highest
-  rate with no overrun at all over the 10 s;
+  same run. Reported: the highest rate at which the driver misses no more deadlines than the machine
+  alone ("sustained": long ticks ≤ the no-op loop's overruns, no driver error) and
+  the highest rate with no overrun at all over the 10 s;
 
 and for the GCS virtual device, request/response pairs per second over TCP on loopback (``POS? 1``), next
 to a line-echo server written the same way (the ratio is what the GCS protocol and the plant cost).
@@ -236,8 +237,8 @@ class _NoOp:
 
 def _rates(driver: Any, duration_s: float, baselines: dict[int, dict[str, Any]]) -> dict[str, Any]:
     """The driver loop at each ladder rate for ``duration_s``, next to the no-op loop's overruns at the
-    same rate (``baselines``, same run). Sustained: the highest rate whose tick p99 fits the period;
-    overrun-free: the highest rate without a single overrun (none, on a machine that stalls)."""
+    same rate (``baselines``, same run). Sustained: :func:`sustained_rate`; overrun-free: the highest rate
+    without a single overrun (none, on a machine that stalls)."""
     runs = []
     for rate in RATES_HZ:
         r = _run_at(driver, rate, duration_s)
@@ -245,15 +246,26 @@ def _rates(driver: Any, duration_s: float, baselines: dict[int, dict[str, Any]])
         runs.append(r)
         if r["tick_p50_us"] * 1e-6 * rate > 1.0 or r["driver_errors"] > 0.01 * r["ticks"]:
             break  # the median tick no longer fits, or the device fell behind: higher rates are moot
-    sustained = [
-        r["rate_hz"] for r in runs if r["tick_p99_us"] * 1e-6 * r["rate_hz"] < 1.0 and not r["driver_errors"]
-    ]
     clean = [r["rate_hz"] for r in runs if r["overruns"] == 0 and not r["driver_errors"]]
     return {
-        "sustained_hz": max(sustained) if sustained else None,
+        "sustained_hz": sustained_rate(runs),
         "overrun_free_hz": max(clean) if clean else None,
         "runs": runs,
     }
+
+
+def sustained_rate(runs: list[dict[str, Any]]) -> int | None:
+    """The highest rate at which the driver misses no more deadlines than the machine alone: its long
+    ticks are no more than the no-op loop's overruns at that rate, its median tick fits the period, and it
+    reports no error. (A shared VM stalls for tens of ms; "no overrun at all" then holds at no rate.)"""
+    ok = [
+        r["rate_hz"]
+        for r in runs
+        if r["long_ticks"] <= r["noop_overruns"]
+        and r["tick_p50_us"] * 1e-6 * r["rate_hz"] < 1.0
+        and not r["driver_errors"]
+    ]
+    return max(ok) if ok else None
 
 
 def noop_baselines(duration_s: float) -> dict[int, dict[str, Any]]:
@@ -480,7 +492,7 @@ def _lat(d: dict[str, float]) -> str:
 def _rate(r: dict[str, Any]) -> str:
     free = r["overrun_free_hz"]
     return (
-        f"sustained (tick p99 < period) up to {r['sustained_hz']} Hz; "
+        f"sustained up to {sustained_rate(r['runs'])} Hz (long ticks ≤ the no-op loop's overruns); "
         f"overrun-free over the whole run: {f'up to {free} Hz' if free else 'at no rate'}"
     )
 
