@@ -134,6 +134,10 @@ def reply_lines(reply: bytes) -> list[str]:
     return [ln.rstrip(" \r") for ln in reply.decode("ascii", errors="replace").split("\n")]
 
 
+class ReplyOverflow(DeviceReplyError):
+    """A reply grew past ``MAX_REPLY_BYTES`` without its terminator: the stream's alignment is lost."""
+
+
 class ReplyReader:
     """The byte stream of a pyserial port: writes, and replies split on the GCS line terminator.
 
@@ -254,7 +258,7 @@ class ReplyReader:
             if len(self.buf) > MAX_REPLY_BYTES:
                 self.buf.clear()
                 self._scan = 0
-                raise DeviceReplyError(f"{self.where}: reply longer than {MAX_REPLY_BYTES} bytes")
+                raise ReplyOverflow(f"{self.where}: reply longer than {MAX_REPLY_BYTES} bytes")
             if time.monotonic() >= deadline:
                 raise DriverTimeout(f"{self.where}: no complete reply within the timeout")
             self._fill(deadline)
@@ -437,6 +441,8 @@ class GcsDriver(Driver):
                 f"{self.s.url}: no reply to POS?/VOL? within {self.s.timeout_s:g} s"
             ) from None
         if failure is not None:
+            if isinstance(failure, ReplyOverflow):
+                self._desync = True  # a garbled line still counts as one answer; an endless one does not
             raise DeviceReplyError(f"{self.s.url}: {failure}")
         _raise_gcs_error(self.s.url, fault)
         # dated when the answer is in: the controller samples as it answers, so after a stalled round trip

@@ -44,6 +44,8 @@ class FaultyController(GcsController):
                 return reply[:-3]
             if kind == "silent":
                 return b""
+            if kind == "endless":  # a device spewing bytes with no line terminator
+                return b"1=" + b"7" * 70000
         return reply
 
 
@@ -217,7 +219,7 @@ def test_garbled_reply_is_a_typed_error_and_the_stream_stays_aligned(server: Gcs
         assert m.x_um == pytest.approx(6.0, abs=1e-3) and d.u_measured_v == pytest.approx(40.0)
 
 
-@pytest.mark.parametrize("fault", ["partial", "silent"])
+@pytest.mark.parametrize("fault", ["partial", "silent", "endless"])
 def test_partial_or_missing_reply_times_out_then_resynchronises(server: GcsServer, fault: str) -> None:
     controller = server.controller
     assert isinstance(controller, FaultyController)
