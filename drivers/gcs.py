@@ -90,7 +90,9 @@ LF = 0x0A
 SPACE = 0x20
 MAX_REPLY_BYTES = 65536
 
-_NUMBER = re.compile(rb"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
+# unambiguous (each digit can belong to one place only), so a long run of digits cannot make it backtrack
+_NUMBER = re.compile(rb"[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?")
+MAX_NUMBER_BYTES = 40  # a GCS number is a few dozen characters at most
 _INTEGER = re.compile(rb"[+-]?\d{1,10}")
 _ID = re.compile(r"[A-Za-z0-9_]{1,16}")
 
@@ -113,7 +115,7 @@ def parse_value(reply: bytes, ident: bytes) -> float:
     if reply[:eq].strip() != ident:
         raise DeviceReplyError(f"expected an answer for '{ident.decode()}', got {_show(reply)}")
     text = reply[eq + 1 :].strip()
-    if _NUMBER.fullmatch(text) is None:
+    if len(text) > MAX_NUMBER_BYTES or _NUMBER.fullmatch(text) is None:
         raise DeviceReplyError(f"expected a number after '{ident.decode()}=', got {_show(reply)}")
     value = float(text)
     if not math.isfinite(value):

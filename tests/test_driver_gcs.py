@@ -98,6 +98,15 @@ def test_parse_value_rejects_with_a_typed_error(reply: bytes) -> None:
         parse_value(reply, b"1")
 
 
+def test_parser_rejects_endless_digits_without_backtracking() -> None:
+    # a stream of digits glued to the next answer once made the number pattern backtrack for minutes
+    with pytest.raises(DeviceReplyError):
+        parse_value(b"1=" + b"7" * 100_000 + b"1=40.0", b"1")
+    with pytest.raises(DeviceReplyError):
+        parse_value(b"1=" + b"7" * 39 + b"x", b"1")
+    assert parse_value(b"1=" + b"7" * 20, b"1") == 7.7777777777777777e19
+
+
 @settings(max_examples=2000, deadline=None)
 @given(
     st.one_of(
