@@ -117,6 +117,7 @@ def test_parser_rejects_endless_digits_without_backtracking() -> None:
             st.from_regex(rb"[-+0-9.eE_ a-z]{0,20}", fullmatch=True),
             st.sampled_from([b"", b" ", b"\r", b" \n", b"\x00"]),
         ),
+        st.builds(lambda n, tail: b"1=" + b"9" * n + tail, st.integers(0, 5000), st.binary(max_size=8)),
     )
 )
 def test_fuzz_reply_parser_returns_a_number_or_a_typed_error(reply: bytes) -> None:
