@@ -700,6 +700,7 @@ BENCH_SUBJECTS: dict[str, str] = {
     "hysteresis": "rtloop.bench.hysteresis",
     "loop": "rtloop.bench.loop",
     "plant": "rtloop.bench.plant",
+    "paper": "rtloop.bench.paper",
 }
 
 

@@ -255,6 +255,9 @@ class ControllerConfig(Section):
     lead: bool = Field(
         True, description="lead the target by the rig's delay; off for references with jumps (steps)"
     )
+    inverse_rate: Literal["planned", "output"] = Field(
+        "planned", description="rate of the inverse's weights: of the planned voltage, or of the output"
+    )
     xdot_tau_s: float = Field(2e-4, ge=0.0, description="low-pass of the dx/dt estimate (s)")
     load_compensation: Literal["auto", "compliance", "none"] = Field(
         "auto", description="add F/k_s to H: auto = when the model has no load branch"

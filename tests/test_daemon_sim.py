@@ -51,8 +51,16 @@ def model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return model
 
 
+# These tests run the rig at the paper's 1 kHz with the paper's gains (the rig file's own loop is 10 kHz
+# with gains for it); a test's own --set after these wins.
+PINNED = [
+    "--set", "loop.period_s=0.001", "--set", "loop.spin_s=0.0002",
+    "--set", "loop.max_consecutive_overruns=20", "--set", "controller.k=21.0", "--set", "controller.s=2.8",
+]  # fmt: skip
+
+
 def run_json(*args: str) -> tuple[dict[str, Any], subprocess.CompletedProcess[str]]:
-    r = run_cli("run", SIM, "--json", *args)
+    r = run_cli("run", SIM, "--json", *PINNED, *args)
     assert r.stdout.count("\n") == 1, (r.stdout, r.stderr)  # exactly one JSON object on stdout
     return json.loads(r.stdout), r
 
@@ -170,6 +178,7 @@ def test_signal_ramps_down_and_exits_130(model: Path, tmp_path: Path, sig: signa
             "run",
             SIM,
             "--json",
+            *PINNED,
             *SINE,
             "--set",
             f"controller.model='{model}'",

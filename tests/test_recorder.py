@@ -133,6 +133,7 @@ def test_sigkill_loses_at_most_the_last_block(tmp_path: Path) -> None:
     rec, status = tmp_path / "run.rtrec", tmp_path / "status.json"
     args = [
         "run", str(CONFIGS / "sim.toml"), "--record", str(rec),
+        "--set", "loop.period_s=0.001", "--set", "loop.spin_s=0.0002",
         "--set", "controller.kind='pid'", "--set", "controller.bias_v=40.0",
         "--set", "loop.duration_s=60.0", "--set", "telemetry.block_s=0.05",
         "--set", f"loop.status_file='{status}'", "--set", "loop.status_interval_s=0.1",

@@ -21,6 +21,7 @@ def mrac_settings(cfg: ControllerConfig, period_s: float, u_min_v: float, u_max_
         damping_n_s_per_um=cfg.damping_n_s_per_um,
         lag_s=cfg.lag_s,
         lead=cfg.lead,
+        inverse_rate=cfg.inverse_rate,
         xdot_tau_s=cfg.xdot_tau_s,
         reference_kind=rm.kind,
         num=list(rm.num),

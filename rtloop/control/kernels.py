@@ -14,7 +14,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from rtloop.hysteresis.kernels import crpi_inverse_step, rate_update
+from rtloop.hysteresis.kernels import S_FDOT, S_UDOT, crpi_inverse_step, rate_update
 
 FloatArray = NDArray[np.float64]
 
@@ -36,7 +36,8 @@ C_NREF = 11
 C_T = 12  # nominal period (s)
 C_UMIN, C_UMAX = 13, 14  # output limits (V), for conditional integration (anti-windup)
 C_CAB = 15
-C_HEADER = 16
+C_RATE_PLANNED = 16  # 1: the inverse's rate-dependent weights follow the planned (feedforward) voltage
+C_HEADER = 17
 
 # controller state
 X_INIT, X_TPREV, X_XPREV, X_XDOT, X_I1, X_I2 = 0, 1, 2, 3, 4, 5
@@ -85,10 +86,20 @@ def trajectory_derivatives(cs: FloatArray, r: float, t: float) -> tuple[float, f
 
 @numba.njit(cache=True)
 def mrac_step(
-    cp: FloatArray, cs: FloatArray, hp: FloatArray, hs: FloatArray, r: float, x: float, F: float, t: float
+    cp: FloatArray,
+    cs: FloatArray,
+    hp: FloatArray,
+    hs: FloatArray,
+    hs_ff: FloatArray,
+    r: float,
+    x: float,
+    F: float,
+    t: float,
 ) -> float:
     """One tick: the control voltage u (V) for reference r (µm), measured x (µm), load F (N, nan: none) at
-    time t (s). Keeps x_m, e, e1, H in ``cs`` for the recording."""
+    time t (s). Keeps x_m, e, e1, H in ``cs`` for the recording. ``hs_ff``: the state of a second inverse
+    that follows the feedforward target alone, whose rate the main inverse's weights use (see
+    ``rtloop.control.mrac``)."""
     n = int(cp[C_NREF])
     o_ad = C_HEADER
     o_bd = o_ad + n * n
@@ -148,22 +159,33 @@ def mrac_step(
         # so H = x_m(t + τ) + F/k_s − (k + s)∫e − (1 + k s)∬e and the error obeys (30) exactly;
         # x_m(t + τ) ≈ x_m + τ ẋ_m + τ²/2 ẍ_m leads the target by the rig's delay τ.
         lead = cp[C_LEAD]
-        H = xm + lead * xmd + 0.5 * lead * lead * xmdd + comp - (k + s) * cs[X_I1] - (1.0 + k * s) * cs[X_I2]
+        H_ff = xm + lead * xmd + 0.5 * lead * lead * xmdd + comp
+        H = H_ff - (k + s) * cs[X_I1] - (1.0 + k * s) * cs[X_I2]
     elif preset == PRESET_STAGE:
+        H_ff = math.nan
         # mass–spring–damper: a = −(k_s x + c ẋ + F)/m, b = k_s/m; (24) generalised
         a = -cp[C_KE] * x - cp[C_CM] * xdot - cp[C_FM] * Fv
         H = (xmdd - a + (k * k - 1.0) * e - (k + s) * e1) / cp[C_KE]
     elif preset == PRESET_PAPER:
+        H_ff = math.nan
         # the paper's (17): a = F/m, b = −K_E, so K_E H = e − k²e + k e1 + s e1 − ẍ_m + F/m (24)
         H = (e - k * k * e + k * e1 + s * e1 - xmdd + cp[C_FM] * Fv) / cp[C_KE]
     else:
         lead = cp[C_LEAD]
         H = xm + lead * xmd + 0.5 * lead * lead * xmdd + comp  # open-loop inverse feedforward
+        H_ff = math.nan
 
     if H != H or abs(H) > 1e12:
         cs[X_XM], cs[X_XMD], cs[X_XMDD], cs[X_E], cs[X_E1], cs[X_H] = xm, xmd, xmdd, e, e1, H
         cs[X_U] = math.nan
         return math.nan
+    if cp[C_RATE_PLANNED] > 0.5 and H_ff == H_ff:
+        # the rate that sets the inverse's weights (3) is that of the planned voltage: the inverse of the
+        # feedforward target alone. The feedback's corrections then do not modulate the weights, which
+        # would close a loop through the rate estimate that high gains drive unstable.
+        hs[S_UDOT] = hs_ff[S_UDOT]
+        hs[S_FDOT] = hs_ff[S_FDOT]
+        crpi_inverse_step(hp, hs_ff, H_ff, F, dt)
     u = crpi_inverse_step(hp, hs, H, F, dt)  # (25) through the inverse (27)–(29), load and Λ compensated
     if preset == PRESET_QUASISTATIC:
         # integrate after use (explicit Euler); hold the integrators while the output is past the limits

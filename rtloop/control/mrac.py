@@ -32,6 +32,13 @@ F > 0 (N) pushes x down. Presets of the design model (``preset``):
   such as a step, has no derivatives to lead with). The integrators are held while the output is
   beyond the voltage limits (conditional integration), so they never wind up against the clamp.
 
+The rate-dependent inverse weights (27)–(29) are taken "at the current rate": by default the rate of the
+planned voltage, i.e. of a second inverse that follows the feedforward target alone (``inverse_rate =
+"planned"``); with ``"output"`` the rate of the voltage actually sent. The first keeps the feedback out of
+the weights: a correction that changes u changes u̇, hence the weights, hence u again, a loop through the
+rate estimate that drove the simulated bench unstable above k ≈ 1500 with it and not with the planned
+rate.
+
 ẋ is estimated from the sampled x by a backward difference through a one-pole low-pass of time constant
 ``xdot_tau_s`` (exactly discretised for each tick's measured dt); the ``quasistatic`` law does not need it
 (its integrals replace ẋ), it is used for e1 (recorded) and by the other presets. With the ``trajectory``
@@ -78,6 +85,7 @@ class MracSettings:
     damping_n_s_per_um: float = 0.0
     lag_s: float = 0.0
     lead: bool = True
+    inverse_rate: Literal["planned", "output"] = "planned"
     xdot_tau_s: float = 2e-4
     reference_kind: Literal["transfer_function", "trajectory"] = "transfer_function"
     num: list[float] = field(default_factory=lambda: list(PAPER_NUM))
@@ -113,6 +121,7 @@ class MracController:
         cp[CK.C_FM] = 1e6 / st.mass_kg
         cp[CK.C_KS] = st.k_s_n_per_um
         cp[CK.C_LEAD] = self.lead_s
+        cp[CK.C_RATE_PLANNED] = 1.0 if (st.inverse_rate == "planned" and model.h1.is_rate_dependent) else 0.0
         cp[CK.C_TAUD] = st.xdot_tau_s
         compliance = st.load_compliance if st.load_compliance is not None else model.h2 is None
         cp[CK.C_LOADCOMP] = 1.0 if compliance else 0.0
@@ -134,6 +143,7 @@ class MracController:
         """Back to rest: reference model at zero, integrators empty, inverse operators virgin."""
         self._cs = np.zeros(CK.X_HEADER + 2 * self._n_ref)
         self._hp, self._hs = self.model.pack()
+        self._hs_ff = self._hs.copy()
 
     def step(self, ref_um: float, measurement: Measurement) -> float:
         """The raw control voltage (V) for this tick."""
@@ -143,6 +153,7 @@ class MracController:
                 self._cs,
                 self._hp,
                 self._hs,
+                self._hs_ff,
                 ref_um,
                 measurement.x_um,
                 measurement.f_n,

@@ -332,20 +332,29 @@ def _delayed_trace(tr: Trace, delay_s: float) -> Trace:
 
 
 def search_delay(traces: list[Trace], window: Window | None, opts: FitOptions, kind: ModelKind) -> float:
-    """The input delay d (s, a whole number of samples up to ``max_delay_s``) that minimises the fit
-    error of the weights' least-squares stage: a one-dimensional alignment of x against u (and F)."""
+    """The input delay d (s, up to ``max_delay_s``) that minimises the fit error of the weights'
+    least-squares stage: a one-dimensional alignment of x against u (and F). Whole samples first, then a
+    bounded scalar search within a sample of the best (the inputs interpolated linearly), because at
+    100 Hz half a sample at 10 kHz is already 3 % of the amplitude."""
+    from scipy.optimize import minimize_scalar
+
     dt = min(tr.dt_s for tr in traces)
     steps = max(0, round(opts.max_delay_s / dt))
-    best, best_err = 0.0, np.inf
-    for j in range(steps + 1):
-        o = FitOptions(**{**opts.__dict__, "input_delay_s": j * dt, "deadzones": 0, "hidden": 0})
+
+    def mse(delay: float) -> float:
+        o = FitOptions(**{**opts.__dict__, "input_delay_s": max(delay, 0.0), "deadzones": 0, "hidden": 0})
         designs, r1, _, r2, _, ud, fd = _prepare(traces, window, o, kind)
         prob = _Problem(designs, kind, r1, r2, ud, fd)
         th1, th2 = prob.linear(prob.min_slope(), prob.x)
-        err = float(np.mean((prob.predict(th1, DeadZoneOutput.identity(), th2) - prob.x) ** 2))
-        if err < best_err:
-            best, best_err = j * dt, err
-    return best
+        return float(np.mean((prob.predict(th1, DeadZoneOutput.identity(), th2) - prob.x) ** 2))
+
+    errs = [mse(j * dt) for j in range(steps + 1)]
+    j = int(np.argmin(errs))
+    lo, hi = max(0.0, (j - 1) * dt), min(opts.max_delay_s, (j + 1) * dt)
+    if hi <= lo:
+        return j * dt
+    res = minimize_scalar(mse, bounds=(lo, hi), method="bounded", options={"xatol": 1e-3 * dt, "maxiter": 20})
+    return float(res.x) if float(res.fun) < errs[j] else j * dt
 
 
 def _fit_kind(
