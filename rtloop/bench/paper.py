@@ -172,6 +172,40 @@ def _beside(rows: list[dict[str, Any]], paper: list[dict[str, Any]]) -> list[dic
     return out
 
 
+def controller_step_us(n: int = 50_000) -> dict[str, float]:
+    """Per-tick cost of the rig's controller (MRAC + inverse CRPI with its load branch and Λ), through
+    Python as the loop calls it, on a 100 Hz, 20 µm tracking stream: p50, p99, p99.9 (µs)."""
+    import time
+
+    from drivers.base import Measurement
+    from rtloop.config import load_rig
+    from rtloop.control.build import build_controller
+    from rtloop.identify.modelfile import load_model
+
+    rig = load_rig(_rig_path(), ["controller.reference_model.kind='trajectory'"])
+    cfg = rig.config
+    model = load_model(rig.resolve(cfg.controller.model or "sim-model.json"))
+    ctrl = build_controller(cfg.controller, model, cfg.loop.period_s, cfg.safety.u_min_v, cfg.safety.u_max_v)
+    m = Measurement()
+    T = cfg.loop.period_s
+    refs = [OFFSET_UM + AMPLITUDE_UM * math.sin(2 * math.pi * 100.0 * i * T) for i in range(n)]
+    loads = [300.0 + 100.0 * math.sin(2 * math.pi * 100.0 * i * T) for i in range(n)]
+    times = np.empty(n)
+    clock = time.perf_counter_ns
+    for i in range(n):
+        m.t_s, m.x_um, m.f_n = i * T, refs[i - 1] if i else OFFSET_UM, loads[i]
+        t0 = clock()
+        ctrl.step(refs[i], m)
+        times[i] = clock() - t0
+    us = times[1000:] / 1e3  # after the first calls (caches, branch predictors)
+    return {
+        "p50": float(np.percentile(us, 50)),
+        "p99": float(np.percentile(us, 99)),
+        "p999": float(np.percentile(us, 99.9)),
+        "n": int(us.size),
+    }
+
+
 def run(quick: bool = False) -> dict[str, Any]:
     """Every figure of the paper bench (``quick``: 5 and 100 Hz only, for a smoke test)."""
     freqs = (5.0, 100.0) if quick else FREQS_HZ
@@ -212,6 +246,7 @@ def run(quick: bool = False) -> dict[str, Any]:
     }
     return {
         "rig": str(_rig_path()),
+        "controller_step_us": controller_step_us(5_000 if quick else 50_000),
         "table1": table1,
         "table1_dynamic": table1_dynamic,
         "table2": table2,
@@ -238,7 +273,12 @@ def format_text(r: dict[str, Any]) -> str:
             )
         return out
 
-    lines = ["paper bench on the simulated rig (" + r["rig"] + ")"]
+    c = r["controller_step_us"]
+    lines = [
+        "paper bench on the simulated rig (" + r["rig"] + ")",
+        f"controller step (MRAC + inverse CRPI): p50 {c['p50']:.2f} µs, p99 {c['p99']:.2f} µs, "
+        f"p99.9 {c['p999']:.2f} µs over {c['n']} ticks",
+    ]
     lines += rows(
         "Table 1: the identified CRPI model against the plant (u = 50 + 50 sin 2πft V, load of f)",
         r["table1"],

@@ -1,0 +1,24 @@
+"""``rtloop bench paper --json``: the keys issue 5 names, rows beside the paper's figures (no speed asserts)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+from tests.conftest import run_cli
+
+
+def test_bench_paper_quick_has_the_contract_keys() -> None:
+    r = run_cli("bench", "paper", "--quick", "--json", timeout=600)
+    assert r.returncode == 0, r.stderr
+    obj = json.loads(r.stdout)
+    for key in ("table1", "table2", "dynamic_sine", "triangle", "baselines", "paper"):
+        assert key in obj
+    assert set(obj["baselines"]) == {"feedforward", "pid"}
+    for row in obj["table1"] + obj["table2"] + obj["baselines"]["pid"] + obj["baselines"]["feedforward"]:
+        assert {"freq_hz", "mean_abs_um", "rmse_um"} <= set(row)
+        assert math.isfinite(row["rmse_um"]) and row["mean_abs_um"] <= row["rmse_um"] + 1e-12
+    assert [r["freq_hz"] for r in obj["paper"]["table2"]] == [5.0, 20.0, 50.0, 100.0]
+    # the closed loop tracks: the MRAC beats the open-loop feedforward it is built on
+    for mrac, ff in zip(obj["table2"], obj["baselines"]["feedforward"], strict=True):
+        assert mrac["rmse_um"] < ff["rmse_um"]
