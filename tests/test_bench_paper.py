@@ -1,4 +1,5 @@
-"""``rtloop bench paper --json``: the keys issue 5 names, rows beside the paper's figures (no speed asserts)."""
+"""``rtloop bench paper --json``: the keys issue 5 names, rows beside the paper's figures
+(no speed asserts)."""
 
 from __future__ import annotations
 

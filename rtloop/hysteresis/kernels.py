@@ -244,6 +244,21 @@ def _commit_rates(p: FloatArray, s: FloatArray, u: float, F: float, dt: float) -
     s[S_FPREV] = F
 
 
+@numba.njit(cache=True, inline="always")
+def _h1_step(p: FloatArray, s: FloatArray, u: float) -> float:
+    """The voltage branch H1[u] (7) before S, weights at the lagged rate; commits the H1 operators."""
+    n1 = int(p[P_N1])
+    o_r1, o_b1, o_k1, o_q1 = int(p[P_O_R1]), int(p[P_O_B1]), int(p[P_O_K1]), int(p[P_O_Q1])
+    ud = _clamp(s[S_UDOT], p[P_UD_LO], p[P_UD_HI])
+    v = u - p[P_U0]
+    h = 0.0
+    for i in range(n1):
+        y = _play(s[S_HEADER + i], v, p[o_r1 + i])
+        s[S_HEADER + i] = y
+        h += (p[o_b1 + i] + p[o_k1 + i] * ud + p[o_q1 + i] * abs(ud)) * y
+    return h
+
+
 @numba.njit(cache=True)
 def crpi_step(p: FloatArray, s: FloatArray, u: float, F: float, dt: float) -> float:
     """One sample of the CRPI model (10): z = S(H1[u]) + H2[F] + Λ[u, F] + offset (µm).
@@ -252,18 +267,11 @@ def crpi_step(p: FloatArray, s: FloatArray, u: float, F: float, dt: float) -> fl
     (s). The rate-dependent weights (3) use the filtered rates known before this sample (one-sample lag),
     which is what lets the inverse be exact. Commits the operator states.
     """
-    n1, m = int(p[P_N1]), int(p[P_M])
-    o_r1, o_b1, o_k1, o_q1 = int(p[P_O_R1]), int(p[P_O_B1]), int(p[P_O_K1]), int(p[P_O_Q1])
+    m = int(p[P_M])
     o_bp, o_sig = int(p[P_O_BP]), int(p[P_O_SIG])
     if F != F:
         F = p[P_F0]
-    ud = _clamp(s[S_UDOT], p[P_UD_LO], p[P_UD_HI])
-    v = u - p[P_U0]
-    h = 0.0
-    for i in range(n1):
-        y = _play(s[S_HEADER + i], v, p[o_r1 + i])
-        s[S_HEADER + i] = y
-        h += (p[o_b1 + i] + p[o_k1 + i] * ud + p[o_q1 + i] * abs(ud)) * y
+    h = _h1_step(p, s, u)
     z = deadzone_eval(p[o_bp : o_bp + m], p[o_sig : o_sig + m + 1], h) + p[P_OFFSET]
     if p[P_HAS_H2] > 0.5:
         z += _h2_step(p, s, F)
@@ -332,8 +340,7 @@ def crpi_inverse_step(p: FloatArray, s: FloatArray, z: float, F: float, dt: floa
     of S∘H1. The forward state is then committed with the u found, so forward(inverse(z)) = z to rounding
     for the PI/RDPI kinds and within the fixed-point tolerance with a coupling network.
     """
-    n1, m = int(p[P_N1]), int(p[P_M])
-    o_r1, o_b1, o_k1, o_q1 = int(p[P_O_R1]), int(p[P_O_B1]), int(p[P_O_K1]), int(p[P_O_Q1])
+    m = int(p[P_M])
     o_bp, o_sig, o_sb = int(p[P_O_BP]), int(p[P_O_SIG]), int(p[P_O_SB])
     if F != F:
         F = p[P_F0]
@@ -356,14 +363,7 @@ def crpi_inverse_step(p: FloatArray, s: FloatArray, z: float, F: float, dt: floa
         if not has_net or abs(u - u_guess) <= p[P_TOL]:
             break
         u_guess = u
-    # commit the forward H1 with the u found
-    ud = _clamp(s[S_UDOT], p[P_UD_LO], p[P_UD_HI])
-    v = u - p[P_U0]
-    hh = 0.0
-    for i in range(n1):
-        y = _play(s[S_HEADER + i], v, p[o_r1 + i])
-        s[S_HEADER + i] = y
-        hh += (p[o_b1 + i] + p[o_k1 + i] * ud + p[o_q1 + i] * abs(ud)) * y
+    hh = _h1_step(p, s, u)  # commit the forward H1 with the u found
     _commit_rates(p, s, u, F, dt)
     s[S_H1] = hh
     s[S_Z] = z
