@@ -19,15 +19,15 @@ on their way, so before its next request it resynchronises: it discards pending 
 drops every line up to the identification it read at ``open`` (bounded by ``resync_timeout_s``).
 
 Measured with ``benchmarks/bench_drivers.py`` against the virtual controller in another process, over TCP
-on loopback, on a shared 2-CPU VM under SCHED_FIFO:
+on loopback, on a shared 2-CPU VM under SCHED_FIFO (two runs):
 
-- ``read()`` round trip: median 77 µs, p99 200 µs. That is 1.1× the bare ``POS?`` exchange on the same
-  socket.
-- A whole tick (``read()`` + ``write()``): median 97 µs.
-- Sustained loop rate: 2 kHz. At that rate the driver misses no more deadlines than a no-op loop does
-  on the same machine.
-- No rate runs 10 s without a single overrun on that machine, because the machine itself stalls for up
-  to 120 ms.
+- ``read()`` round trip: median 77–91 µs, p99 ≈ 200 µs. That is 1.1–1.2× the bare ``POS?`` exchange on
+  the same socket.
+- A whole tick (``read()`` + ``write()``): median 97–111 µs.
+- Sustained loop rate: 1–2 kHz, depending on the machine's load. At that rate the driver misses no more
+  deadlines than a no-op loop does on the same machine.
+- No rate runs 10 s without a single overrun on that machine, because the machine itself stalls for
+  120–160 ms.
 
 Over RS-232 at 115200 baud, the ~55 bytes of a tick take ~5 ms on the wire alone, so use a period of at
 least 10 ms there.
