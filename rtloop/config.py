@@ -92,7 +92,9 @@ class SafetyConfig(Section):
     stuck_min_du_v: float = Field(
         1.0, ge=0.0, description="voltage change over the stuck window that makes a frozen x suspicious (V)"
     )
-    max_driver_timeouts: int = Field(3, ge=1, description="fault after this many driver timeouts in a row")
+    max_driver_timeouts: int = Field(
+        3, ge=1, description="fault after this many lost samples in a row (timeouts or garbled replies)"
+    )
 
     @model_validator(mode="after")
     def _ranges(self) -> SafetyConfig:

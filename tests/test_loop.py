@@ -196,3 +196,40 @@ def test_no_signal_handlers_off_the_main_thread() -> None:
     th.start()
     th.join()
     assert out["code"] == EXIT_OK
+
+
+def test_a_garbled_reply_is_a_lost_sample_not_the_end_of_the_run() -> None:
+    """One DeviceReplyError (the driver resynchronises after it) holds the output for that tick; only
+    ``max_driver_timeouts`` lost samples in a row fault the run."""
+    from drivers.base import DeviceReplyError
+
+    rig = load_rig(None, BASE)
+    clock = VirtualClock()
+    driver = FakeStage(FakeSettings(), DriverContext(now=clock.now_s), clock)
+    real_read = driver.read
+    calls = {"n": 0}
+
+    def read() -> Any:
+        calls["n"] += 1
+        if calls["n"] in (300, 600, 601):  # one alone, then two in a row: under the limit of 3
+            raise DeviceReplyError("garbled reply: 'A=1.2\\x00'")
+        return real_read()
+
+    driver.read = read  # type: ignore[method-assign]
+    summary, code = Daemon(rig, driver, Proportional(), clock, stream=None, install_signals=False).run()
+    assert code == EXIT_OK and summary["faults"] == []
+    # three in a row is the limit: the run faults as for timeouts
+    calls["n"] = 0
+    clock = VirtualClock()
+    driver = FakeStage(FakeSettings(), DriverContext(now=clock.now_s), clock)
+    real_read = driver.read
+
+    def read3() -> Any:
+        calls["n"] += 1
+        if 300 <= calls["n"] < 303:
+            raise DeviceReplyError("garbled")
+        return real_read()
+
+    driver.read = read3  # type: ignore[method-assign]
+    summary, code = Daemon(rig, driver, Proportional(), clock, stream=None, install_signals=False).run()
+    assert code == EXIT_FAULT and summary["faults"][0]["kind"] == "driver_timeout"

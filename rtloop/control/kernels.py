@@ -111,6 +111,10 @@ def mrac_step(
     dt = cp[C_T] if first else t - cs[X_TPREV]
     if not dt > 0.0:
         dt = cp[C_T]
+    # after a stall, integrate (and differentiate) over at most ten periods: the gap is not error the
+    # loop could have acted on, and integrating all of it would overshoot when the loop resumes
+    if dt > 10.0 * cp[C_T]:
+        dt = 10.0 * cp[C_T]
     have_f = F == F
     Fv = F if have_f else 0.0
 

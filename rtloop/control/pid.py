@@ -60,6 +60,9 @@ class PidController:
         dt = t - self._t_prev if self._t_prev == self._t_prev else st.period_s
         if not dt > 0.0:
             dt = st.period_s
+        # after a stall (a VM pause, held samples) integrate at most ten periods: the gap is not error
+        # the loop could have acted on, and integrating all of it overshoots when the loop resumes
+        dt = min(dt, 10.0 * st.period_s)
         if self._x_prev == self._x_prev:
             raw = (x - self._x_prev) / dt
             a = math.exp(-dt / st.d_filter_s) if st.d_filter_s > 0.0 else 0.0

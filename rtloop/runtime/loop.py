@@ -29,7 +29,7 @@ import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
-from drivers.base import Driver, DriverError, DriverTimeout
+from drivers.base import DeviceReplyError, Driver, DriverError, DriverTimeout
 from rtloop.runtime.clock import Clock
 from rtloop.runtime.jitter import JitterMonitor
 from rtloop.runtime.safety import ARMED, FAULT, RUNNING, STOPPED, Supervisor
@@ -160,8 +160,10 @@ class FixedRateLoop:
             sample_ok = True
             try:
                 m = driver.read()
-            except DriverTimeout:
-                m = measurement  # the previous sample, flagged: the supervisor holds and counts
+            except (DriverTimeout, DeviceReplyError):
+                # a lost sample (no answer, or a garbled one the driver resynchronises after): the
+                # previous sample, flagged; the supervisor holds and counts them in a row
+                m = measurement
                 sample_ok = False
             except DriverError as exc:
                 sup.trip("driver_error", t_s, f"read: {type(exc).__name__}: {exc}")
