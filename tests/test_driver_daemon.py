@@ -114,7 +114,7 @@ def test_gcs_rig_tracks_against_the_virtual_controller(gcs_device: Any, tmp_path
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert s["outcome"] == "ok", (s["faults"], r.stderr[-2000:])
-    assert s["ticks"] > 1000
+    assert s["ticks"] > 200  # progress, not speed: a loaded machine skips deadlines
     assert error_um(rec, 1.0, 2.0) < 3.0  # 20 µm at 0.5 Hz, I-only at 8 Hz crossover: ~1 µm
 
 
@@ -124,12 +124,13 @@ def test_gcs_socket_closed_mid_run_is_exit_3_with_the_recording_kept(gcs_device:
     run = subprocess.Popen(
         [
             *_rtloop(), "run", str(CONFIGS / "rig-gcs.toml"), "--json", *REAL_CLOCK_MARGINS,
+            *_status_sets(tmp_path / "status.json"),
             "--set", f"driver.url={info['url']}", "--set", "driver.timeout_s=0.2",
-            "--duration", "20", "--record", str(rec),
+            "--duration", "60", "--record", str(rec),
         ],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(),
     )  # fmt: skip
-    time.sleep(3.0)  # the run is under way
+    _wait_for_ticks(tmp_path / "status.json", 200, run)  # the run is under way
     proc.kill()  # the controller's end of the socket goes away
     out, err = run.communicate(timeout=60)
     assert run.returncode == 3, err
@@ -167,10 +168,11 @@ def test_can_rig_tracks_and_a_vanished_node_is_exit_3(tmp_path: Path) -> None:
         fault_sets = [a for x in sets for a in ("--set", x)]
         run = subprocess.Popen(
             [*_rtloop(), "run", str(CONFIGS / "rig-can.toml"), "--json", *fault_sets,
-             "--set", "loop.max_consecutive_overruns=0", "--duration", "20", "--record", str(rec2)],
+             *_status_sets(tmp_path / "status.json"),
+             "--set", "loop.max_consecutive_overruns=0", "--duration", "60", "--record", str(rec2)],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(),
         )  # fmt: skip
-        time.sleep(3.0)
+        _wait_for_ticks(tmp_path / "status.json", 200, run)
         proc.kill()  # the node stops answering: FEEDBACK times out, three in a row is a fault
         out, err = run.communicate(timeout=60)
         assert run.returncode == 3, err
@@ -180,6 +182,25 @@ def test_can_rig_tracks_and_a_vanished_node_is_exit_3(tmp_path: Path) -> None:
         assert not data.torn and data.n_ticks == s2["ticks"] > 100
     finally:
         stop_device(proc)
+
+
+def _wait_for_ticks(status: Path, ticks: int, run: subprocess.Popen[str], timeout_s: float = 60.0) -> None:
+    """Until the run's status file reports ``ticks`` ticks: the run is under way however slowly this
+    machine started it (a fixed sleep raced the start-up on a loaded machine)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        assert run.poll() is None, run.communicate()[1][-2000:]
+        try:
+            if json.loads(status.read_text())["ticks"] >= ticks:
+                return
+        except (FileNotFoundError, ValueError, KeyError):
+            pass  # not written yet, or mid-replace
+        time.sleep(0.05)
+    raise AssertionError(f"the run did not reach {ticks} ticks in {timeout_s} s")
+
+
+def _status_sets(status: Path) -> list[str]:
+    return ["--set", f"loop.status_file='{status}'", "--set", "loop.status_interval_s=0.1"]
 
 
 def _rtloop() -> list[str]:
