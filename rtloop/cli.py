@@ -12,10 +12,18 @@ import json
 import math
 import sys
 from collections.abc import Callable, Sequence
-from typing import Any, NoReturn
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, NoReturn
 
 from rtloop import __version__
 from rtloop.errors import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_OK, BadInputError, RtloopError
+from rtloop.jsonable import jsonable as _jsonable
+
+if TYPE_CHECKING:
+    from drivers.base import Driver
+    from rtloop.config import Rig
+    from rtloop.control.base import Controller
+    from rtloop.runtime.clock import Clock
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -25,19 +33,6 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         self.exit(EXIT_BAD_INPUT, f"{self.prog}: {message}\n")
-
-
-def _jsonable(obj: Any) -> Any:
-    """``obj`` with non-finite floats as null (JSON has no nan/inf) and numpy scalars as Python ones."""
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if hasattr(obj, "item") and callable(obj.item) and getattr(obj, "shape", None) == ():
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 
 def emit(args: argparse.Namespace, obj: dict[str, Any], text: str) -> None:
@@ -109,6 +104,151 @@ def _add_config(sub: Any) -> None:
     s.set_defaults(handler=_cmd_config_schema)
 
 
+# =========================================================================================== run
+def _positive_seconds(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds > 0, got {text!r}") from None
+    if not v > 0 or not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a number of seconds > 0, got {text!r}")
+    return v
+
+
+def _build_clock(rig: Rig) -> Clock:
+    from rtloop.runtime.clock import make_clock
+
+    loop = rig.config.loop
+    return make_clock(loop.clock, loop.spin_s, loop.min_sleep_s)
+
+
+def _build_driver(rig: Rig, clock: Clock) -> Driver:
+    """The driver the rig file names, on the loop's clock."""
+    from drivers.base import DriverContext
+    from drivers.registry import driver_class
+
+    cls = driver_class(rig.config.driver.kind)  # load_rig has checked that the kind exists
+    ctx = DriverContext(
+        now=clock.now_s, base_dir=rig.base_dir, plant=rig.config.plant, seed=rig.config.plant.seed
+    )
+    return cls(rig.driver_settings, ctx)
+
+
+def _build_controller(rig: Rig) -> Controller:
+    """The controller ``[controller] kind`` names, with its hysteresis model file when it needs one."""
+    from rtloop.control.build import build_controller
+    from rtloop.identify.modelfile import load_model
+
+    cfg = rig.config.controller
+    source = str(rig.path) if rig.path is not None else "<defaults>"
+    model = load_model(rig.resolve(cfg.model)) if cfg.model else None
+    if model is None and cfg.kind in ("mrac", "feedforward"):
+        raise BadInputError(
+            source,
+            "controller.model",
+            f"controller {cfg.kind!r} needs a hysteresis model file (rtloop identify writes one), "
+            "or choose controller.kind = 'pid'",
+        )
+    safety = rig.config.safety
+    try:
+        return build_controller(cfg, model, rig.config.loop.period_s, safety.u_min_v, safety.u_max_v)
+    except ValueError as exc:
+        raise BadInputError(source, "controller", str(exc)) from None
+
+
+def run_rig(rig: Rig, record_path: Path | None = None, quiet: bool = False) -> tuple[dict[str, Any], int]:
+    """One run of ``rig`` as ``rtloop run`` does it: clock, driver, controller, daemon. ``quiet``: no
+    status stream and no signal handlers (for runs inside tune and bench workers)."""
+    from rtloop.runtime.daemon import Daemon  # after the rig file is known good: numba
+
+    clock = _build_clock(rig)
+    driver = _build_driver(rig, clock)
+    controller = _build_controller(rig)
+    if quiet:
+        return Daemon(
+            rig, driver, controller, clock, record_path=record_path, stream=None, install_signals=False
+        ).run()
+    return Daemon(rig, driver, controller, clock, record_path=record_path).run()
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from rtloop.config import load_rig, resolve_path
+
+    overrides = list(args.overrides)
+    if args.duration is not None:
+        overrides.append(f"loop.duration_s={args.duration!r}")
+    rig = load_rig(args.rig, overrides)
+    from rtloop.runtime.daemon import summary_text
+
+    record: Path | None = None
+    if args.record is not None:
+        record = Path(args.record)  # on the command line: relative to the working directory
+    elif rig.config.telemetry.record:
+        record = resolve_path(rig.base_dir, rig.config.telemetry.record)  # in the rig file: to the file
+    summary, code = run_rig(rig, record)
+    emit(args, summary, summary_text(summary))
+    return code
+
+
+def _add_run(sub: Any) -> None:
+    p = sub.add_parser("run", help="run a rig: the fixed-rate loop with safety supervisor and recording")
+    p.add_argument("rig", help="rig file (TOML)")
+    p.add_argument(
+        "--duration", type=_positive_seconds, metavar="S", help="run length (s), overrides loop.duration_s"
+    )
+    p.add_argument("--record", metavar="PATH", help="native recording to write (overrides telemetry.record)")
+    _add_set(p)
+    _add_json(p)
+    p.set_defaults(handler=_cmd_run)
+
+
+# =========================================================================================== export, report
+def _cmd_export(args: argparse.Namespace) -> int:
+    from rtloop.telemetry.export import export_csv, export_npz
+    from rtloop.telemetry.recording import read_recording
+
+    rec = read_recording(args.recording)
+    if args.csv:
+        n, out, fmt = export_csv(rec, args.csv), args.csv, "csv"
+    else:
+        n, out, fmt = export_npz(rec, args.npz), args.npz, "npz"
+    result = {"recording": args.recording, "out": out, "format": fmt, "ticks": n, "torn": rec.torn}
+    text = f"{args.recording}: {n} ticks → {out}" + (f" (torn tail: {rec.torn_detail})" if rec.torn else "")
+    emit(args, result, text)
+    return EXIT_OK
+
+
+def _add_export(sub: Any) -> None:
+    p = sub.add_parser("export", help="convert a native recording to CSV or NPZ")
+    p.add_argument("recording", help="native recording (.rtrec)")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--csv", metavar="OUT", help="write CSV (header row, one row per tick)")
+    g.add_argument(
+        "--npz", metavar="OUT", help="write NPZ (one array per column, header and summary as JSON)"
+    )
+    _add_json(p)
+    p.set_defaults(handler=_cmd_export)
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from rtloop.telemetry.recording import read_recording
+    from rtloop.telemetry.report import write_report
+
+    rec = read_recording(args.recording)
+    files = write_report(rec, args.out)
+    result = {"recording": args.recording, "out": args.out, "files": [str(f) for f in files]}
+    emit(args, result, f"{args.recording}: report in {args.out} ({len(files)} files, open index.html)")
+    return EXIT_OK
+
+
+def _add_report(sub: Any) -> None:
+    p = sub.add_parser("report", help="plots and a one-page HTML summary of a recording")
+    p.add_argument("recording", help="native recording (.rtrec)")
+    p.add_argument("--out", required=True, metavar="DIR", help="folder for the PNG plots and index.html")
+    _add_json(p)
+    p.set_defaults(handler=_cmd_report)
+
+
 # =========================================================================================== identify
 def parse_window(text: str | None) -> tuple[float, float] | None:
     """``T0:T1`` (s) → (t0, t1); either side may be empty (``:5``, ``3:``)."""
@@ -127,6 +267,19 @@ def parse_window(text: str | None) -> tuple[float, float] | None:
     return (t0, t1)
 
 
+def _delay_arg(text: str) -> float | None:
+    """``--delay-s``: seconds ≥ 0, or ``auto`` (searched, None)."""
+    if text == "auto":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise BadInputError("--delay-s", text, "expected seconds >= 0 or 'auto'") from None
+    if not (math.isfinite(value) and 0.0 <= value < 1.0):
+        raise BadInputError("--delay-s", text, "expected seconds in [0, 1) or 'auto'")
+    return value
+
+
 def _cmd_identify(args: argparse.Namespace) -> int:
     from rtloop.identify.fit import FitOptions, identify
     from rtloop.identify.modelfile import save_model
@@ -143,6 +296,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         hidden=args.hidden,
         network_method=args.train,
         seed=args.seed,
+        input_delay_s=_delay_arg(args.delay_s),
     )
     res = identify(traces, window, opts)
     fit = {
@@ -157,6 +311,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
             "hidden": opts.hidden,
             "train": opts.network_method,
             "seed": opts.seed,
+            "delay_s": args.delay_s,
         },
         "selection": res.selection,
         "seconds": res.seconds,
@@ -167,6 +322,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         "model": res.model.kind,
         "out": str(args.out),
         "n_operators": res.model.n_operators,
+        "input_delay_s": res.model.input_delay_s,
         "metrics": dict(m),
         "selection": res.selection,
         "seconds": res.seconds,
@@ -177,6 +333,8 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         f"  fit: RMSE {m['rmse_um']:.4f} µm, mean |e| {m['mean_abs_um']:.4f} µm, "
         f"max |e| {m['max_abs_um']:.4f} µm, NRMSE {m['nrmse_pct']:.3f} %"
     )
+    if res.model.input_delay_s > 0:
+        text += f"\n  input delay {res.model.input_delay_s * 1e6:.0f} µs"
     if res.selection and "heldout_rmse_um" in res.selection:
         sc = res.selection["heldout_rmse_um"]
         text += "\n  chosen over " + ", ".join(f"{k}: {v:.4f} µm held out" for k, v in sc.items())
@@ -207,7 +365,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _add_identify(sub: Any) -> None:
-    from rtloop.identify.network import TRAIN_METHODS
+    from rtloop.identify import TRAIN_METHODS
 
     p = sub.add_parser("identify", help="identify a hysteresis model (pi, rdpi, crpi) from measured data")
     p.add_argument("data", nargs="+", help="CSV files (t_s, u_v, x_um[, f_n]) or native recordings")
@@ -234,6 +392,11 @@ def _add_identify(sub: Any) -> None:
         help="coupling-network training: lbfgs (default) or sdbp (the paper's)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the network initialisation")
+    p.add_argument(
+        "--delay-s",
+        default="0",
+        help="input delay of the model (s), or 'auto' to search it (whole samples up to 2 ms); default 0",
+    )
     p.add_argument("--window", help="fit window T0:T1 in seconds")
     p.add_argument("--out", required=True, help="model file to write (JSON)")
     _add_json(p)
@@ -457,10 +620,88 @@ def _add_simulate(sub: Any) -> None:
     p.set_defaults(handler=_cmd_simulate)
 
 
+# =========================================================================================== tune
+def _grid_arg(text: str | None, name: str, default: tuple[float, ...]) -> tuple[float, ...]:
+    """``A:B:STEP`` (inclusive of B) → the grid; None → ``default``."""
+    if text is None:
+        return default
+    try:
+        a, b, step = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise BadInputError(name, text, "expected START:STOP:STEP, e.g. 5:50:5") from None
+    if not (step > 0 and b >= a > 0):
+        raise BadInputError(name, text, "expected 0 < START <= STOP and STEP > 0")
+    n = math.floor((b - a) / step + 1e-9) + 1
+    if n > 10_000:
+        raise BadInputError(name, text, f"{n} values is too many (at most 10000)")
+    return tuple(round(a + i * step, 10) for i in range(n))
+
+
+def _cmd_tune(args: argparse.Namespace) -> int:
+    from concurrent.futures import ProcessPoolExecutor
+
+    from rtloop.config import load_rig
+    from rtloop.control.tune import PAPER_K_GRID, PAPER_S_GRID, tune
+
+    ks = _grid_arg(args.k_grid, "--k-grid", PAPER_K_GRID)
+    ss = _grid_arg(args.s_grid, "--s-grid", PAPER_S_GRID)
+    rig = load_rig(args.rig, args.overrides)  # bad input is found here, before any worker starts
+    if rig.config.controller.model is None:
+        raise BadInputError(str(args.rig), "controller.model", "tuning the MRAC needs its hysteresis model")
+    _build_controller(rig)  # the model file loads and is invertible
+    workers = args.workers or None
+    total = len(ks) * len(ss) + (0 if args.no_refine else 171)
+    from tqdm import tqdm
+
+    with (
+        ProcessPoolExecutor(max_workers=workers) as ex,
+        tqdm(
+            total=total,
+            desc="tune",
+            unit="pair",
+            disable=args.json or not sys.stderr.isatty(),
+            file=sys.stderr,
+        ) as bar,
+    ):
+        res = tune(
+            str(args.rig),
+            run_rig,
+            args.overrides,
+            ks,
+            ss,
+            refine=not args.no_refine,
+            executor=ex,
+            progress=bar.update,
+        )
+    obj = res.summary()
+    text = (
+        f"best k = {res.k:g}, s = {res.s:g}: settling {res.settling_s * 1e3:.2f} ms, overshoot "
+        f"{res.overshoot_pct:.2f} % ({res.stable} of {res.evaluated} pairs stable)\n"
+        "  the paper found k = 21, s = 2.8: 0.02 s settling, 0.8 % overshoot"
+    )
+    emit(args, obj, text)
+    return EXIT_OK
+
+
+def _add_tune(sub: Any) -> None:
+    p = sub.add_parser("tune", help="the paper's step-response search for the MRAC gains k and s")
+    p.add_argument("rig", help="rig file (TOML) of the simulated rig to tune on")
+    p.add_argument("--k-grid", metavar="A:B:STEP", help="k grid (default the paper's 5:50:5)")
+    p.add_argument("--s-grid", metavar="A:B:STEP", help="s grid (default the paper's 0.1:10:0.1)")
+    p.add_argument("--no-refine", action="store_true", help="skip the finer grid around the best pair")
+    p.add_argument("--workers", type=int, default=0, help="worker processes (default: one per core)")
+    _add_set(p)
+    _add_json(p)
+    p.set_defaults(handler=_cmd_tune)
+
+
 # =========================================================================================== bench
 BENCH_SUBJECTS: dict[str, str] = {
     "hysteresis": "rtloop.bench.hysteresis",
+    "loop": "rtloop.bench.loop",
     "plant": "rtloop.bench.plant",
+    "paper": "rtloop.bench.paper",
+    "drivers": "rtloop.bench.drivers",
 }
 
 
@@ -596,8 +837,240 @@ def _add_diagnose(sub: Any) -> None:
     st.set_defaults(handler=_cmd_diagnose)
 
 
+# =========================================================================================== virtual-device
+def _parse_tcp(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` (``[::1]:PORT`` for IPv6, ``:PORT`` for 127.0.0.1; port 0: any free port)."""
+    host, sep, port_text = text.rpartition(":")
+    if not sep:
+        raise BadInputError("--tcp", text, "expected HOST:PORT")
+    host = host.strip("[]") or "127.0.0.1"
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise BadInputError("--tcp", text, "expected HOST:PORT with an integer port") from None
+    if not 0 <= port <= 65535:
+        raise BadInputError("--tcp", text, "expected a port in 0..65535")
+    return host, port
+
+
+class _StopSignals:
+    """SIGINT/SIGTERM set an event instead of raising, so a device closes its endpoints in order."""
+
+    def __init__(self) -> None:
+        import threading
+
+        self.event = threading.Event()
+        self.signal: int | None = None
+        self._old: dict[int, Any] = {}
+
+    def __enter__(self) -> _StopSignals:
+        import signal
+
+        def handler(signum: int, frame: Any) -> None:
+            self.signal = signum
+            self.event.set()
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._old[sig] = signal.signal(sig, handler)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        import signal
+
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+    def wait(self, duration_s: float | None) -> int:
+        """Block until a signal or ``duration_s``; the exit status that ends the command."""
+        self.event.wait(duration_s)
+        return EXIT_INTERRUPTED if self.signal is not None else EXIT_OK
+
+
+def _rig_plant(rig: Any) -> Any:
+    from sim_backends.virtual.plant_link import make_plant
+
+    return make_plant(rig.config.plant, rig.base_dir)
+
+
+def _device_settings(args: argparse.Namespace, rig: Any, kind: str, no_endpoint: str) -> Any:
+    """The rig's driver settings for a device that serves the driver ``kind`` and takes no
+    ``--tcp``/``--pty`` (``no_endpoint`` says why)."""
+    if rig.config.driver.kind != kind:
+        raise BadInputError(
+            args.rig,
+            "driver.kind",
+            f"expected {kind!r} for a {args.device} virtual device, got {rig.config.driver.kind!r}",
+        )
+    if args.tcp or args.pty:
+        raise BadInputError("--tcp/--pty", None, no_endpoint)
+    return rig.driver_settings
+
+
+def _serve_gcs(args: argparse.Namespace, rig: Any, stop: _StopSignals) -> int:
+    from drivers.gcs import GcsSettings
+    from sim_backends.virtual.gcs import DEFAULT_PORT, GcsController, GcsServer
+
+    s = rig.driver_settings  # a gcs rig names the axis and channel its driver will use
+    ids = (s.axis, str(s.channel)) if isinstance(s, GcsSettings) else ("1", "1")
+    endpoint = _parse_tcp(args.tcp) if args.tcp else ("127.0.0.1", DEFAULT_PORT)
+    server = GcsServer(GcsController(_rig_plant(rig), axis=ids[0], channel=ids[1]))
+    info: dict[str, Any] = {"device": "gcs", "rig": str(args.rig)}
+    if args.pty:
+        path = server.open_pty()
+        info.update(transport="pty", pty=path, url=path)
+        text = f"gcs virtual device on pseudo-terminal {path} (driver.url = {path!r})"
+    else:
+        try:
+            host, port = server.listen_tcp(*endpoint)
+        except OSError as exc:
+            where = f"{endpoint[0]}:{endpoint[1]}"
+            raise BadInputError("--tcp", where, f"cannot listen there ({exc.strerror})") from None
+        url = f"socket://{host}:{port}"
+        info.update(transport="tcp", host=host, port=port, url=url)
+        text = f"gcs virtual device listening on {host}:{port} (driver.url = {url!r})"
+    server.start()
+    emit(args, info, text)
+    try:
+        return stop.wait(args.duration)
+    finally:
+        server.stop()
+
+
+def _serve_can(args: argparse.Namespace, rig: Any, stop: _StopSignals) -> int:
+    from drivers.base import DriverError
+    from drivers.can_controller import CanSettings, DbcError, open_bus
+    from sim_backends.virtual.can_node import CanNode
+
+    s = _device_settings(args, rig, "can", "a CAN node serves the rig's bus (driver.interface)")
+    assert isinstance(s, CanSettings)
+    try:
+        bus = open_bus(s)
+    except DriverError as exc:
+        raise BadInputError(args.rig, "driver.interface", str(exc)) from None
+    try:
+        try:
+            node = CanNode(bus, rig.resolve(s.dbc), _rig_plant(rig), id_offset=s.id_offset)
+        except DbcError as exc:
+            raise BadInputError(args.rig, "driver.dbc", str(exc)) from None
+        node.start()
+        info = {
+            "device": "can",
+            "rig": str(args.rig),
+            "interface": s.interface,
+            "channel": s.resolved_channel(),
+            "dbc": str(rig.resolve(s.dbc)),
+            "ids": node.ids,
+        }
+        emit(args, info, f"can virtual node on {s.interface}:{s.resolved_channel()} ({rig.resolve(s.dbc)})")
+        try:
+            return stop.wait(args.duration)
+        finally:
+            node.stop()
+    finally:
+        bus.shutdown()
+
+
+def _serve_daq(args: argparse.Namespace, rig: Any, stop: _StopSignals) -> int:
+    import math
+    import time
+
+    from drivers.base import DriverContext, DriverError
+    from drivers.pci1716 import Pci1716Driver, Pci1716Settings
+    from rtloop.errors import RunFault
+
+    s = _device_settings(args, rig, "pci1716", "the DAQ card emulator is in-process with its driver")
+    assert isinstance(s, Pci1716Settings)
+    s = s.model_copy(update={"backend": "emulated"})
+    context = DriverContext(now=time.monotonic, base_dir=rig.base_dir, plant=_rig_plant(rig))
+    driver = Pci1716Driver(s, context)
+    period_s = rig.config.loop.period_s
+    ticks = 0
+    x_lo = f_lo = math.inf
+    x_hi = f_hi = -math.inf
+    try:
+        with driver:
+            info = {
+                "device": "daq",
+                "rig": str(args.rig),
+                "transport": "in-process",
+                "card": driver.describe(),
+            }
+            card = driver.describe()
+            emit(
+                args,
+                info,
+                f"daq card emulator ({card['board']}) behind the pci1716 driver; self-check loop at "
+                f"{1.0 / period_s:g} Hz until interrupted",
+            )
+            lim = driver.limits
+            mid, amp = 0.5 * (lim.u_min_v + lim.u_max_v), 0.4 * (lim.u_max_v - lim.u_min_v)
+            t0 = time.monotonic()
+            deadline = t0
+            end = math.inf if args.duration is None else t0 + args.duration
+            while not stop.event.is_set() and deadline < end:
+                m = driver.read()
+                driver.write(mid + amp * math.sin(2.0 * math.pi * (m.t_s - t0)))  # 1 Hz over 10..90 %
+                ticks += 1
+                x_lo, x_hi = min(x_lo, m.x_um), max(x_hi, m.x_um)
+                if math.isfinite(m.f_n):
+                    f_lo, f_hi = min(f_lo, m.f_n), max(f_hi, m.f_n)
+                deadline += period_s
+                delay = deadline - time.monotonic()
+                if delay > 0:
+                    stop.event.wait(delay)
+            driver.safe_state(rig.config.safety.safe_v)
+    except DriverError as exc:
+        raise RunFault(f"daq self-check: {exc}") from None
+    sys.stderr.write(
+        f"daq self-check: {ticks} ticks, x in [{x_lo:.3f}, {x_hi:.3f}] µm, F in [{f_lo:.3f}, {f_hi:.3f}] N\n"
+    )
+    return EXIT_INTERRUPTED if stop.signal is not None else EXIT_OK
+
+
+def _cmd_virtual_device(args: argparse.Namespace) -> int:
+    from rtloop.config import load_rig
+
+    if args.duration is not None and not args.duration > 0:
+        raise BadInputError("--duration", str(args.duration), "expected a number of seconds > 0")
+    rig = load_rig(args.rig, args.overrides)
+    serve = {"gcs": _serve_gcs, "can": _serve_can, "daq": _serve_daq}[args.device]
+    with _StopSignals() as stop:
+        return serve(args, rig, stop)
+
+
+def _add_virtual_device(sub: Any) -> None:
+    p = sub.add_parser(
+        "virtual-device",
+        help="serve a virtual device (the rig's plant behind a DAQ card, GCS controller or CAN node)",
+        description="Serve one virtual device until SIGINT/SIGTERM (or --duration). As soon as it is ready "
+        "it prints where it listens (with --json as one JSON line). gcs: TCP (default 127.0.0.1:50000) or a "
+        "pseudo-terminal; can: the rig's driver.interface/channel; daq: the card emulator is in-process with "
+        "the pci1716 driver, so this runs the driver against it in a self-check loop at the rig's period.",
+    )
+    p.add_argument("device", choices=["daq", "gcs", "can"], help="which device")
+    p.add_argument("--rig", required=True, help="rig file (TOML): its [plant], and [driver] for can/daq")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--tcp", metavar="HOST:PORT", help="gcs: listen here (port 0: any free port)")
+    where.add_argument("--pty", action="store_true", help="gcs: serve a pseudo-terminal instead of TCP")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (exit 0)")
+    _add_set(p)
+    _add_json(p)
+    p.set_defaults(handler=_cmd_virtual_device)
+
+
 # =========================================================================================== main
-COMMANDS: list[Callable[[Any], None]] = [_add_config, _add_identify, _add_simulate, _add_bench, _add_diagnose]
+COMMANDS: list[Callable[[Any], None]] = [
+    _add_run,
+    _add_config,
+    _add_identify,
+    _add_simulate,
+    _add_tune,
+    _add_bench,
+    _add_export,
+    _add_report,
+    _add_virtual_device,
+    _add_diagnose,
+]
 
 
 def build_parser() -> argparse.ArgumentParser:

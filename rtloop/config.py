@@ -45,6 +45,13 @@ class LoopConfig(Section):
         "realtime", description="realtime: monotonic clock; virtual: jumps to each deadline (tests)"
     )
     spin_s: float = Field(2e-4, ge=0.0, description="the last part of each period is spun, not slept (s)")
+    min_sleep_s: float = Field(
+        1e-5,
+        ge=0.0,
+        le=0.1,
+        description="every tick really sleeps at least this long, even when late, so a SCHED_FIFO loop "
+        "never starves the kernel (s)",
+    )
     overrun_policy: Literal["skip", "catch_up"] = Field(
         "skip", description="skip: next deadline after now; catch_up: run the missed ticks at once"
     )
@@ -85,7 +92,9 @@ class SafetyConfig(Section):
     stuck_min_du_v: float = Field(
         1.0, ge=0.0, description="voltage change over the stuck window that makes a frozen x suspicious (V)"
     )
-    max_driver_timeouts: int = Field(3, ge=1, description="fault after this many driver timeouts in a row")
+    max_driver_timeouts: int = Field(
+        3, ge=1, description="fault after this many lost samples in a row (timeouts or garbled replies)"
+    )
 
     @model_validator(mode="after")
     def _ranges(self) -> SafetyConfig:
@@ -102,9 +111,18 @@ class SafetyConfig(Section):
 class TelemetryConfig(Section):
     """Recording of every tick."""
 
-    record: str | None = Field(None, description="native recording path; none records nothing")
-    block_s: float = Field(0.1, gt=0.0, le=10.0, description="one recorded block spans this long (s)")
-    ring_blocks: int = Field(32, ge=2, description="blocks the ring holds before the loop must wait")
+    record: str | None = Field(
+        None, description="native recording path (relative to the rig file); none records nothing"
+    )
+    block_s: float = Field(
+        0.1,
+        gt=0.0,
+        le=10.0,
+        description="one recorded block spans this long (s); a kill -9 loses at most one",
+    )
+    ring_blocks: int = Field(
+        32, ge=2, description="blocks the ring holds; a writer this far behind drops ticks and faults the run"
+    )
 
 
 # --------------------------------------------------------------------------------------------- reference
@@ -214,9 +232,9 @@ class ReferenceModelConfig(Section):
     @model_validator(mode="after")
     def _proper(self) -> ReferenceModelConfig:
         if self.kind == "transfer_function":
-            from rtloop.control.reference import discretise
+            from rtloop.control.reference import check_transfer_function
 
-            discretise(self.num, self.den, 1e-3)  # raises ValueError with the reason
+            check_transfer_function(self.num, self.den)  # raises ValueError with the reason
         return self
 
 
@@ -233,7 +251,15 @@ class ControllerConfig(Section):
     k_s_n_per_um: float = Field(60.0, gt=0.0, description="stack stiffness k_s (N/µm), the paper's 60")
     mass_kg: float = Field(0.06, gt=0.0, description="equivalent mass m (kg) of the stage preset and (17)")
     damping_n_s_per_um: float = Field(0.0, ge=0.0, description="damping c (N·s/µm) of the stage preset")
-    lag_s: float = Field(0.0, ge=0.0, description="lag fed forward as τ·dx_m/dt (s): amplifier, sensor, ZOH")
+    lag_s: float = Field(
+        0.0, ge=0.0, description="lead added to the model's input delay and the half-period hold (s)"
+    )
+    lead: bool = Field(
+        True, description="lead the target by the rig's delay; off for references with jumps (steps)"
+    )
+    inverse_rate: Literal["planned", "output"] = Field(
+        "planned", description="rate of the inverse's weights: of the planned voltage, or of the output"
+    )
     xdot_tau_s: float = Field(2e-4, ge=0.0, description="low-pass of the dx/dt estimate (s)")
     load_compensation: Literal["auto", "compliance", "none"] = Field(
         "auto", description="add F/k_s to H: auto = when the model has no load branch"
@@ -335,6 +361,9 @@ def format_validation_error(source: str, err: ValidationError, prefix: str = "")
     where = ".".join(([prefix] if prefix else []) + loc_parts) or None
     kind = first.get("type", "")
     msg = str(first.get("msg", "invalid value"))
+    if kind == "union_tag_not_found":  # a [reference] (or --set reference.x=...) without its kind
+        where = ".".join(([prefix] if prefix else []) + loc_parts + ["kind"])
+        return BadInputError(source, where, f"required key is missing (one of {', '.join(sorted(tags))})")
     if kind == "extra_forbidden":
         expected = "unknown key"
     elif kind == "missing":
@@ -352,8 +381,16 @@ def format_validation_error(source: str, err: ValidationError, prefix: str = "")
     return BadInputError(source, where, expected)
 
 
-def load_rig(path: str | Path | None, overrides: list[str] | None = None) -> Rig:
-    """Read, merge ``--set`` overrides into, and validate a rig file (``None``: all defaults)."""
+def load_rig(
+    path: str | Path | None,
+    overrides: list[str] | None = None,
+    replace: dict[str, Any] | None = None,
+) -> Rig:
+    """Read, merge ``--set`` overrides into, and validate a rig file (``None``: all defaults).
+
+    ``replace``: whole sections (top-level keys) that replace the file's before the overrides apply, for
+    callers that swap a section of another kind in (tune's step reference).
+    """
     overrides = overrides or []
     source = str(path) if path is not None else "<defaults>"
     tree: dict[str, Any] = {}
@@ -370,6 +407,8 @@ def load_rig(path: str | Path | None, overrides: list[str] | None = None) -> Rig
             tree = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
             raise BadInputError(source, None, f"TOML syntax error: {exc}") from None
+    if replace:
+        tree.update(replace)
     tree = apply_overrides(tree, overrides)
     try:
         config = RigConfig.model_validate(tree)

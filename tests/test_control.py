@@ -11,7 +11,8 @@ from hypothesis import strategies as st
 from scipy import signal
 
 from drivers.base import Measurement
-from rtloop.control import FeedforwardController, MracController, MracSettings, PidController, PidSettings
+from rtloop.control.mrac import FeedforwardController, MracController, MracSettings
+from rtloop.control.pid import PidController, PidSettings
 from rtloop.control.reference import PAPER_DEN, PAPER_NUM, discretise
 from rtloop.hysteresis import DeadZoneOutput, HysteresisModel, RateDependentPI
 
@@ -149,19 +150,23 @@ def test_stage_and_paper_presets_converge_on_their_own_design_models() -> None:
 
 
 def test_feedforward_inverts_the_plant_model_on_a_slow_sine() -> None:
-    """Stated error: the open-loop inverse on its own model, 1 Hz, tracks to within 1e-6 µm (exact inverse,
-    one sample of transport lag accounted for by tracking the delayed reference)."""
+    """Stated error: the open-loop inverse on its own model at 1 Hz puts the plant on the reference led by
+    the feedforward's lead τ (half a period of hold here) to within 1e-6 µm: the inverse is exact and the
+    cubic extrapolation x_m + τ ẋ_m + τ²/2 ẍ_m errs by O((ωτ)³)."""
     T = 1e-3
     model = _model(3)
     ff = FeedforwardController(model, MracSettings(period_s=T, reference_kind="trajectory"))
+    assert ff.lead_s == pytest.approx(T / 2)
     plant = HysteresisModel.from_dict(model.to_dict())
     m = Measurement()
-    ref = 10 + 8 * np.sin(2 * np.pi * 1.0 * np.arange(3000) * T)
+    t = np.arange(3000) * T
+    ref = 10 + 8 * np.sin(2 * np.pi * 1.0 * t)
     xs = []
     for n, r in enumerate(ref):
         m.t_s, m.x_um = n * T, 0.0
         xs.append(plant.step(ff.step(float(r), m), 0.0, T))
-    np.testing.assert_allclose(np.asarray(xs), ref, atol=1e-6)
+    led = 10 + 8 * np.sin(2 * np.pi * 1.0 * (t + T / 2))
+    np.testing.assert_allclose(np.asarray(xs)[4:], led[4:], atol=1e-6)  # from the 4th sample: the cubic
 
 
 @given(
@@ -207,3 +212,40 @@ def test_pid_anti_windup_and_derivative_on_measurement() -> None:
     pid.step(0.0, m)
     m.t_s = 1e-3
     assert pid.step(5.0, m) == pytest.approx(5.0, rel=1e-12)  # K_p·e only: x did not move
+
+
+def test_step_metrics_settling_and_overshoot() -> None:
+    from rtloop.control.tune import StepTest, step_metrics
+
+    test = StepTest(x0_um=0.0, step_um=10.0, t_step_s=0.1, duration_s=1.0)
+    t = np.arange(0, 1.05, 1e-3)
+    x = np.where(t < 0.1, 0.0, 10.0 * (1 - np.exp(-(t - 0.1) / 0.05)))
+    x[t >= 1.0] = 0.0  # the ramp-down after the run must not count
+    settling, overshoot, _ = step_metrics(t, x, test)
+    assert settling == pytest.approx(0.05 * math.log(50), abs=2e-3)  # into ±2 % of 10 µm
+    assert overshoot == 0.0
+    x2 = x + np.where(t >= 0.1, 1.5 * np.exp(-(t - 0.1) / 0.2) * np.sin(30 * (t - 0.1)), 0.0)
+    assert 2.0 < step_metrics(t, x2, test)[1] < 10.0  # a ringing response overshoots
+
+
+def test_tune_finds_a_stable_pair_on_the_default_rig() -> None:
+    from tests.conftest import CONFIGS, run_cli
+
+    r = run_cli(
+        "tune",
+        str(CONFIGS / "sim.toml"),
+        "--k-grid",
+        "5:50:45",
+        "--s-grid",
+        "0.1:10:9.9",
+        "--no-refine",
+        "--json",
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr
+    import json
+
+    obj = json.loads(r.stdout)
+    assert obj["evaluated"] == 4 and obj["stable"] >= 1
+    assert obj["k"] in (5.0, 50.0) and obj["s"] in (0.1, 10.0)
+    assert 0.0 <= obj["settling_s"] < 2.0 and obj["overshoot_pct"] >= 0.0
