@@ -750,9 +750,9 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
         raise BadInputError("--max-effects", str(args.max_effects), "expected at least 1")
     traces = read_traces(args.real)
     if args.report is not None:
-        from rtloop.diagnose.report import _matplotlib
+        from rtloop.telemetry.report import pyplot
 
-        _matplotlib()  # fail now, in one line, not after the work
+        pyplot("rtloop diagnose --report")  # fail now, in one line, not after the work
     from rtloop.diagnose.run import Options, diagnose
 
     opts = Options(

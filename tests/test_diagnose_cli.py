@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import json
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -26,21 +27,14 @@ def _real_excerpt(tmp_path: Path, t0: float = 2.0, t1: float = 6.0) -> Path:
     return out
 
 
+def _diagnose_pi(data: Path, effects: str, *extra: str) -> subprocess.CompletedProcess[str]:
+    """``rtloop diagnose`` of ``data`` against a PI twin, trying only ``effects``, one process."""
+    args = ["--real", str(data), "--twin", "pi", "--effects", effects, "--workers", "1", *extra]
+    return run_cli("diagnose", *args, timeout=300)
+
+
 def test_diagnose_real_data_json_and_load_not_identifiable(tmp_path: Path) -> None:
-    data = _real_excerpt(tmp_path)
-    r = run_cli(
-        "diagnose",
-        "--real",
-        str(data),
-        "--twin",
-        "pi",
-        "--effects",
-        "load_coupling,thermal_drift,sensor_delay",
-        "--workers",
-        "1",
-        "--json",
-        timeout=300,
-    )
+    r = _diagnose_pi(_real_excerpt(tmp_path), "load_coupling,thermal_drift,sensor_delay", "--json")
     assert r.returncode == 0, r.stderr
     o = json.loads(r.stdout)
     assert {"split", "gap", "where", "candidates", "verdict"} <= set(o)
@@ -77,21 +71,7 @@ def test_selftest_names_a_withheld_effect_and_none_on_clean_data() -> None:
 
 def test_report_writes_a_page_with_plots(tmp_path: Path) -> None:
     pytest.importorskip("matplotlib")
-    data = _real_excerpt(tmp_path)
-    r = run_cli(
-        "diagnose",
-        "--real",
-        str(data),
-        "--twin",
-        "pi",
-        "--effects",
-        "thermal_drift",
-        "--workers",
-        "1",
-        "--report",
-        str(tmp_path / "rep"),
-        timeout=300,
-    )
+    r = _diagnose_pi(_real_excerpt(tmp_path), "thermal_drift", "--report", str(tmp_path / "rep"))
     assert r.returncode == 0, r.stderr
     page = (tmp_path / "rep" / "index.html").read_text(encoding="utf-8")
     assert page.count("<img") >= 4 and "thermal_drift" in page

@@ -4,7 +4,7 @@ against the measured displacement's, the loops (displacement against drive) meas
 the candidate ranking.
 
 Plots need matplotlib, the optional ``plot`` extra; it is imported only here, so everything else runs
-without it, and its absence is one line of bad input naming ``--report``.
+without it, and its absence is one line (exit 2) naming ``rtloop diagnose --report``.
 """
 
 from __future__ import annotations
@@ -19,19 +19,7 @@ import numpy as np
 
 from rtloop.diagnose.run import Diagnosis
 from rtloop.errors import BadInputError
-
-
-def _matplotlib() -> Any:
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        raise BadInputError(
-            "--report", None, "needs matplotlib, the optional plot extra (pip install 'rtloop[plot]')"
-        ) from None
-    return plt
+from rtloop.telemetry.report import pyplot, report_folder
 
 
 def _png(fig: Any) -> str:
@@ -139,14 +127,8 @@ def _table(rows: list[list[str]], head: list[str]) -> str:
 
 def write_report(directory: str | Path, d: Diagnosis) -> Path:
     """Write ``DIRECTORY/index.html``; returns its path."""
-    plt = _matplotlib()
-    out = Path(directory)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise BadInputError(
-            str(out), None, f"cannot create the report folder ({exc.strerror or exc})"
-        ) from None
+    plt = pyplot("rtloop diagnose --report")
+    out = report_folder(directory)
     r = d.result
     figs = [
         ("Held-out residual against time", _residual_figure(plt, d)),

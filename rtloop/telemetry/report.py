@@ -28,7 +28,8 @@ class MissingExtra(RtloopError):
     exit_code = 2
 
 
-def _pyplot() -> Any:
+def pyplot(command: str = "rtloop report") -> Any:
+    """matplotlib's pyplot on the Agg backend; :class:`MissingExtra` naming ``command`` without it."""
     try:
         import matplotlib
 
@@ -36,9 +37,21 @@ def _pyplot() -> Any:
         import matplotlib.pyplot as plt
     except ImportError:
         raise MissingExtra(
-            "rtloop report needs matplotlib: install the plot extra (pip install 'rtloop[plot]')"
+            f"{command} needs matplotlib: install the plot extra (pip install 'rtloop[plot]')"
         ) from None
     return plt
+
+
+def report_folder(path: str | Path) -> Path:
+    """The report's output folder, made if needed; one line of bad input when it cannot be."""
+    out = Path(path)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise BadInputError(
+            str(out), None, f"cannot create the report folder ({exc.strerror or exc})"
+        ) from None
+    return out
 
 
 def _fmt(v: Any, unit: str = "") -> str:
@@ -96,14 +109,8 @@ def summary_rows(rec: Recording) -> list[tuple[str, str]]:
 
 def write_report(rec: Recording, out_dir: str | Path) -> list[Path]:
     """Write the plots and ``index.html`` into ``out_dir``; returns the files written."""
-    plt = _pyplot()
-    out = Path(out_dir)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise BadInputError(
-            str(out), None, f"cannot create the report folder ({exc.strerror or exc})"
-        ) from None
+    plt = pyplot()
+    out = report_folder(out_dir)
     if rec.n_ticks == 0:
         raise BadInputError(rec.path, None, "the recording holds no ticks to plot")
     c = rec.columns
