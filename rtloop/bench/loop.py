@@ -148,9 +148,12 @@ class LoopBench:
         fifo_priority: int = 50,
         loop_cpu: int | None = None,
         progress: Callable[[str], None] | None = None,
+        rate_overrides: dict[float, list[str]] | None = None,
     ) -> None:
         self.rig_path = rig_path
         self.overrides = list(overrides)
+        # settings that belong to a loop rate (the controller's gains), applied when running at that rate
+        self.rate_overrides = {float(k): list(v) for k, v in (rate_overrides or {}).items()}
         self.make_driver = make_driver
         self.make_controller = make_controller
         self.seconds, self.rate_hz = float(seconds), float(rate_hz)
@@ -188,6 +191,7 @@ class LoopBench:
                 f"loop.cpu_affinity=[{self.loop_cpu}]",
                 "loop.mlockall=true",
             ]
+        extra += self.rate_overrides.get(float(rate_hz), [])
         return load_rig(self.rig_path, [*self.overrides, *extra])
 
     def _ours(
@@ -363,6 +367,12 @@ BENCH_REFERENCE = [
 ]
 """The benchmark's trajectory: a 20 µm, 5 Hz sine at mid-stroke of the simulated stack."""
 
+MRAC_GAINS_1KHZ = ["controller.k=300.0", "controller.s=60.0"]
+"""MRAC gains (1/s) for the 1 kHz runs: the rig's k = 1000 is for its 10 kHz loop, and k·T = 1 at 1 kHz
+leaves the discretised law oscillating (e = x − x_m 18 µm rms). With these, e is 0.37 µm rms at 1 kHz
+(``rtloop run configs/sim.toml --set loop.clock='virtual' --set loop.period_s=0.001 --set controller.k=300
+--set controller.s=60``; k = 50, s = 10: 0.87 µm)."""
+
 
 def identified_model(rig: Rig, out: Path) -> Path:
     """A PI model of the rig's simulated plant, identified from 2 s of u = 50 + 50 sin(2π·5 t) V without
@@ -405,6 +415,7 @@ def run(quick: bool = False) -> dict[str, Any]:
         hog_seconds=secs,
         alloc_ticks=5_000 if quick else 20_000,
         progress=lambda line: print(f"rtloop bench loop: {line}", file=sys.stderr, flush=True),
+        rate_overrides={1000.0: MRAC_GAINS_1KHZ} if rig.config.controller.kind == "mrac" else None,
     )
     try:
         out = bench.run()
