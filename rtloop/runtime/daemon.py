@@ -444,8 +444,9 @@ def summary_text(summary: dict[str, Any]) -> str:
         + (
             "-"
             if rmse is None or rmse != rmse
-            else f"x − reference rmse {rmse:.4g} µm (mean |·| {tr['mean_abs_um']:.4g} µm), "
-            f"e = x − x_m rmse {tr['model_rmse_um']:.4g} µm"
+            else f"e = x − x_m rmse {tr['model_rmse_um']:.4g} µm (against the reference model's output); "
+            f"x − reference rmse {rmse:.4g} µm (mean |·| {tr['mean_abs_um']:.4g} µm: the reference model's "
+            "own lag included)"
         ),
     ]
     for f in summary["faults"]:
