@@ -10,6 +10,7 @@ from __future__ import annotations
 import itertools
 import math
 from abc import ABC, abstractmethod
+from bisect import bisect_right
 from collections.abc import Sequence
 
 import numpy as np
@@ -279,3 +280,59 @@ class Tabulated(Waveform):
 
     def sample(self, t: FloatArray) -> FloatArray:
         return np.asarray(np.interp(np.asarray(t, dtype=float), self.t, self.v), dtype=float)
+
+
+PIECE_EPS_S = 1e-9
+"""Each segment is played 1 ns late, so that a step meant for a sample instant lands on it despite the
+rounding of t − start."""
+
+
+class Piecewise(Waveform):
+    """Waveforms one after another: ``segments`` of (start time (s), waveform, fade (s)), each played from
+    its own time 0; with a fade the segment is crossfaded in (raised cosine) from the one before, which
+    keeps playing, so the drive has no jump there; before the first start, the first segment at 0."""
+
+    def __init__(self, segments: Sequence[tuple[float, Waveform, float]]) -> None:
+        if not segments:
+            raise ValueError("Piecewise needs at least one segment")
+        self.starts = [float(s) for s, _, _ in segments]
+        self.waves = [w for _, w, _ in segments]
+        self.fades = [float(f) for _, _, f in segments]
+        self._starts = np.asarray(self.starts)
+
+    def _weight(self, i: int, t: float) -> float:
+        """The crossfade weight of segment ``i`` at ``t`` (1: fully in)."""
+        fade = self.fades[i]
+        if i == 0 or fade <= 0.0:
+            return 1.0
+        w = min(max((t - self.starts[i]) / fade, 0.0), 1.0)
+        return 0.5 - 0.5 * math.cos(math.pi * w)
+
+    def _value_of(self, i: int, t: float) -> float:
+        return self.waves[i].value(max(t - self.starts[i], 0.0) + PIECE_EPS_S)
+
+    def value(self, t: float) -> float:
+        i = max(0, bisect_right(self.starts, t) - 1)
+        v = self._value_of(i, t)
+        w = self._weight(i, t)
+        return v if w >= 1.0 else w * v + (1.0 - w) * self._value_of(i - 1, t)
+
+    def _sample_of(self, i: int, t: FloatArray) -> FloatArray:
+        return self.waves[i].sample(np.maximum(t - self.starts[i], 0.0) + PIECE_EPS_S)
+
+    def sample(self, t: FloatArray) -> FloatArray:
+        t = np.asarray(t, dtype=float)
+        idx = np.clip(np.searchsorted(self._starts, t, side="right") - 1, 0, len(self.starts) - 1)
+        out = np.empty_like(t)
+        for i in range(len(self.waves)):
+            sel = idx == i
+            if not np.any(sel):
+                continue
+            ts = t[sel]
+            v = self._sample_of(i, ts)
+            if i > 0 and self.fades[i] > 0:
+                w = np.clip((ts - self.starts[i]) / self.fades[i], 0.0, 1.0)
+                w = 0.5 - 0.5 * np.cos(np.pi * w)
+                v = w * v + (1.0 - w) * self._sample_of(i - 1, ts)
+            out[sel] = v
+        return out

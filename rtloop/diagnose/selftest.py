@@ -33,53 +33,16 @@ import numpy as np
 
 from rtloop import signals
 from rtloop.diagnose.twin import Twin, quiet
-from rtloop.signals import FloatArray, Waveform
+from rtloop.signals import Piecewise, Waveform
 from rtloop.telemetry.tables import Trace
 from sim_backends.config import EFFECT_NAMES, PlantConfig
 from sim_backends.effects import EFFECTS, with_effect, without_effects
 
 RECORD_S = 20.0
 FADE_S = 0.05
-EPS_S = 1e-9
 RATE_HZ = 5000.0
 NONE = "none"
 DEFAULT_RIG = Path(__file__).resolve().parents[2] / "configs" / "sim.toml"
-
-
-class Piecewise(Waveform):
-    """Waveforms one after another: ``segments`` of (start time (s), waveform, fade (s)), each played from
-    its own time 0; with a fade the segment is crossfaded in (raised cosine) from the one before, which
-    keeps playing, so the drive has no jump there; before the first start, the first segment at 0."""
-
-    def __init__(self, segments: Sequence[tuple[float, Waveform, float]]) -> None:
-        self.starts = [float(s) for s, _, _ in segments]
-        self.waves = [w for _, w, _ in segments]
-        self.fades = [float(f) for _, _, f in segments]
-
-    def _at(self, i: int, t: FloatArray) -> FloatArray:
-        # 1 ns late: a step meant for a sample instant lands on it despite the rounding of t − start
-        return self.waves[i].sample(np.maximum(t - self.starts[i], 0.0) + EPS_S)
-
-    def sample(self, t: FloatArray) -> FloatArray:
-        t = np.asarray(t, dtype=float)
-        idx = np.clip(np.searchsorted(np.asarray(self.starts), t, side="right") - 1, 0, len(self.starts) - 1)
-        out = np.empty_like(t)
-        for i in range(len(self.waves)):
-            sel = idx == i
-            if not np.any(sel):
-                continue
-            ts = t[sel]
-            v = self._at(i, ts)
-            fade = self.fades[i]
-            if i > 0 and fade > 0:
-                w = np.clip((ts - self.starts[i]) / fade, 0.0, 1.0)
-                w = 0.5 - 0.5 * np.cos(np.pi * w)
-                v = w * v + (1.0 - w) * self._at(i - 1, ts)
-            out[sel] = v
-        return out
-
-    def value(self, t: float) -> float:
-        return float(self.sample(np.array([t]))[0])
 
 
 def excitation(rng: np.random.Generator, duration_s: float = RECORD_S, rate_hz: float = RATE_HZ) -> Waveform:
