@@ -256,9 +256,14 @@ def mrac_take_over(
     ``ref_um`` (``aux[1:]``: its state at rest for a unit input)."""
     same_shapes = ocs.shape[0] == cs.shape[0] and ohs.shape[0] == hs.shape[0]
     if same_family and same_shapes and ohs_ff.shape[0] == hs_ff.shape[0]:
-        cs[:] = ocs
-        hs[:] = ohs
-        hs_ff[:] = ohs_ff
+        # element loops, not ``cs[:] = ocs``: a slice assignment compiles numba's shape-mismatch error
+        # path (its string formatting), about 2 s of a cold start; the shapes are checked above
+        for i in range(cs.shape[0]):
+            cs[i] = ocs[i]
+        for i in range(hs.shape[0]):
+            hs[i] = ohs[i]
+        for i in range(hs_ff.shape[0]):
+            hs_ff[i] = ohs_ff[i]
         if int(ocp[C_PRESET]) != int(cp[C_PRESET]):
             cs[X_I1] = 0.0
             cs[X_I2] = 0.0
