@@ -1,9 +1,10 @@
 """The GCS controller driver (``kind = "gcs"``): a piezo controller speaking PI's GCS 2.0 ASCII protocol over
 any pyserial URL (``/dev/ttyUSB0``, ``socket://host:port``, ``loop://``, a pseudo-terminal path).
 
-Per tick, one round trip: ``read()`` sends ``POS? <axis>`` and ``VOL? <channel>`` together and waits for
-both answers; ``write(volts)`` sends ``SVA <axis> <volts>`` (open-loop voltage, servo off) and does not
-wait. GCS set commands do not answer, so errors are only known through ``ERR?``. The driver appends
+Per tick, one round trip: ``read()`` sends ``POS? <axis>`` and ``VOL? <channel>`` together (and
+``TAV? <ai_f_channel>`` when a load-cell amplifier is wired to one of the controller's analog inputs) and
+waits for the answers; ``write(volts)`` sends ``SVA <axis> <volts>`` (open-loop voltage, servo off) and
+does not wait. GCS set commands do not answer, so errors are only known through ``ERR?``. The driver appends
 ``ERR?`` to the ``SVA`` every ``err_check_every`` ticks and reads its answer, which the controller sends
 before the next tick's position, with that next read: error checking costs no round trip of its own, only
 a few bytes, and an error caused by a setpoint surfaces one period later as :class:`DeviceFault`.
@@ -24,8 +25,8 @@ timeout a tick, not one resync timeout).
 Measured with ``benchmarks/bench_drivers.py`` against the virtual controller in another process, over TCP
 on loopback, on a shared 2-CPU VM under SCHED_FIFO (two runs):
 
-- ``read()`` round trip: median 77–91 µs, p99 ≈ 200 µs. That is 1.1–1.2× the bare ``POS?`` exchange on
-  the same socket.
+- ``read()`` round trip (without ``TAV?``): median 77–91 µs, p99 ≈ 200 µs. That is 1.1–1.2× the bare
+  ``POS?`` exchange on the same socket.
 - A whole tick (``read()`` + ``write()``): median 97–111 µs.
 - Sustained loop rate: 1–2 kHz, depending on the machine's load. At that rate the driver misses no more
   deadlines than a no-op loop does on the same machine.
@@ -54,6 +55,7 @@ from pydantic import Field, model_validator
 
 from drivers.base import (
     STATUS_NO_LOAD,
+    STATUS_OK,
     DeviceFault,
     DeviceReplyError,
     Driver,
@@ -228,11 +230,20 @@ class GcsSettings(OutputRangeSettings):
     poll_s: float = Field(
         0.02, gt=0.0, le=1.0, description="device-timed playback: how often the driver polls POS?/DRL? (s)"
     )
+    # the paper's CRPI model and its load branch need the load force f_n: with a load cell on the stage,
+    # its amplifier's output goes to an analog input of the controller, which TAV? reads
+    ai_f_channel: int | None = Field(
+        None, ge=1, description="analog input (TAV?) of the load-cell amplifier; none: no load cell wired"
+    )
+    f_n_per_v: float = Field(100.0, description="load cell scaling at that input (N per V)")
+    f_offset_n: float = Field(0.0, description="load at 0 V load-cell output (N)")
 
     @model_validator(mode="after")
     def _check(self) -> GcsSettings:
         if AXIS_ID.fullmatch(self.axis) is None:
             raise ValueError(f"axis must be 1-16 letters, digits or _, got {self.axis!r}")
+        if self.f_n_per_v == 0.0:
+            raise ValueError("f_n_per_v must not be 0")
         return self
 
 
@@ -255,6 +266,9 @@ class GcsDriver(GcsTimedPlayback, Driver):
         self._axis = settings.axis.encode()
         self._channel = str(settings.channel).encode()
         self._query = b"POS? %s\nVOL? %s\n" % (self._axis, self._channel)
+        self._force = str(settings.ai_f_channel).encode() if settings.ai_f_channel is not None else b""
+        if self._force:
+            self._query += b"TAV? %s\n" % self._force
         self._err_pending = 0  # ERR? answers owed before this tick's POS?/VOL?
         self._ticks = 0
         self._desync = False
@@ -391,7 +405,7 @@ class GcsDriver(GcsTimedPlayback, Driver):
         assert self.reader is not None
         failure: DeviceReplyError | None = None
         fault = 0
-        x_um = u_v = math.nan
+        x_um = u_v = f_v = math.nan
         try:
             while self._err_pending:
                 self._err_pending -= 1
@@ -407,11 +421,15 @@ class GcsDriver(GcsTimedPlayback, Driver):
                 u_v = parse_value(self.reader.read_reply(deadline), self._channel)
             except DeviceReplyError as exc:
                 failure = failure or exc
+            if self._force:
+                try:
+                    f_v = parse_value(self.reader.read_reply(deadline), self._force)
+                except DeviceReplyError as exc:
+                    failure = failure or exc
         except DriverTimeout:
             self._desync = True
-            raise DriverTimeout(
-                f"{self.s.url}: no reply to POS?/VOL? within {self.s.timeout_s:g} s"
-            ) from None
+            asked = "POS?/VOL?/TAV?" if self._force else "POS?/VOL?"
+            raise DriverTimeout(f"{self.s.url}: no reply to {asked} within {self.s.timeout_s:g} s") from None
         if failure is not None:
             if isinstance(failure, ReplyOverflow):
                 self._desync = True  # a garbled line still counts as one answer; an endless one does not
@@ -421,8 +439,12 @@ class GcsDriver(GcsTimedPlayback, Driver):
         # the request time would date a fresh sample to the start of the stall
         m.t_s = self.context.now()
         m.x_um = x_um
-        m.f_n = math.nan
-        m.status = STATUS_NO_LOAD
+        if self._force:
+            m.f_n = self.s.f_n_per_v * f_v + self.s.f_offset_n  # as the PCI-1716's load cell
+            m.status = STATUS_OK
+        else:
+            m.f_n = math.nan
+            m.status = STATUS_NO_LOAD
         self.u_measured_v = u_v
         return m
 

@@ -10,7 +10,8 @@ size and the recorder's size from the controller (``SPA?`` of ``0x0E000200``, ``
 that fits the table, the record table rate (``RTR``) the smallest that fits the recording (or the one
 asked for). Playback: ``WGO 1 0``, ``WCL``, the points in ``WAV <t> X|& PNT`` lines of at most
 ``MAX_LINE`` bytes, ``WSL``, ``WGC 1 1`` (one cycle), ``WTR``, ``DRC`` (table 1: the open-loop control
-value, record option 14; table 2: the position, option 2), ``DRT 0 0 0``, ``RTR``, ``ERR?``; then
+value, record option 14; table 2: the position, option 2; with a load cell on analog input
+``ai_f_channel`` and a third table, table 3: its voltage, option 81), ``DRT 0 0 0``, ``RTR``, ``ERR?``; then
 ``WGO 1 1`` starts the generator and the recorder at the same servo cycle. While it plays the driver
 polls ``POS?``, ``DRL?`` and ``#9`` every ``poll_s`` and hands the position to the caller's watch
 (which may stop it: ``WGO 1 0``); then it reads the recorder with ``DRR?`` in chunks.
@@ -43,6 +44,7 @@ from drivers.protocols.gcs import (
     P_DATA_REC_MAX_POINTS,
     P_MAX_WAVE_POINTS,
     P_SERVO_UPDATE_TIME,
+    REC_ANALOG_INPUT,
     REC_OPENLOOP_CONTROL,
     REC_REAL_POSITION,
     parse_error_code,
@@ -55,7 +57,7 @@ from drivers.protocols.gcs import (
 MAX_LINE = 256  # a request line longer than this is too long for PI's controllers (error 3)
 WAVE_TABLE = 1  # the wave table and generator the driver plays through
 WAVE_GENERATOR = 1
-DRR_CHUNK = 2000  # points per DRR? request: two columns of them stay well inside drivers.gcs.MAX_REPLY_BYTES
+DRR_CHUNK = 2000  # points per DRR? request of two columns (fewer of three): inside gcs.MAX_REPLY_BYTES
 
 if TYPE_CHECKING:
     from drivers.gcs import GcsSettings, ReplyReader
@@ -106,6 +108,7 @@ class GcsTimedPlayback:
                 f"{self.s.url}: the controller reports no usable wave generator or data recorder "
                 f"(servo {servo:g} s, {max_wave} wave points, {tables} tables of {per_table} points)"
             )
+        load_table = self.s.ai_f_channel is not None and tables >= 3
         ticks = max(2, math.ceil(duration_s / servo - 1e-9))
         wtr = max(1, math.ceil(ticks / max_wave))
         n_points = math.ceil(ticks / wtr)
@@ -128,6 +131,13 @@ class GcsTimedPlayback:
                 "record_table_rate": rtr,
                 "max_wave_points": max_wave,
                 "record_points_per_table": per_table,
+                "load_cell": (
+                    f"analog input {self.s.ai_f_channel}, record table 3"
+                    if load_table
+                    else "not recorded: the controller has 2 record tables"
+                    if self.s.ai_f_channel is not None
+                    else "none wired"
+                ),
             },
         )
 
@@ -158,6 +168,12 @@ class GcsTimedPlayback:
         info = grid.info
         wtr, rtr = int(info["wave_table_rate"]), int(info["record_table_rate"])
         axb = self._axis
+        ai_f = self.s.ai_f_channel
+        load_table = ai_f is not None and str(info.get("load_cell", "")).endswith("record table 3")
+        drc = b"DRC 1 %s %d 2 %s %d" % (axb, REC_OPENLOOP_CONTROL, axb, REC_REAL_POSITION)
+        if load_table and ai_f is not None:
+            drc += b" 3 %d %d" % (ai_f, REC_ANALOG_INPUT)
+        cols = 3 if load_table else 2
         self._send(b"WGO %d 0\nWCL %d\n" % (WAVE_GENERATOR, WAVE_TABLE))
         self._check("wave generator stop and wave table clear (WGO, WCL)")
         self._upload(u_v)
@@ -171,7 +187,7 @@ class GcsTimedPlayback:
                     b"WSL %d %d\n" % (WAVE_GENERATOR, WAVE_TABLE),
                     b"WGC %d 1\n" % WAVE_GENERATOR,
                     b"WTR %d %d %d\n" % (WAVE_GENERATOR, wtr, interp),
-                    b"DRC 1 %s %d 2 %s %d\n" % (axb, REC_OPENLOOP_CONTROL, axb, REC_REAL_POSITION),
+                    drc + b"\n",
                     b"DRT 0 0 0\n",
                     b"RTR %d\n" % rtr,
                 )
@@ -216,22 +232,26 @@ class GcsTimedPlayback:
                 )
             time.sleep(self.s.poll_s)
         rows: list[list[float]] = []
-        for start in range(1, min(recorded, grid.n_records) + 1, DRR_CHUNK):
-            count = min(DRR_CHUNK, grid.n_records - start + 1, recorded - start + 1)
-            header, chunk = parse_gcs_array(self._q(f"DRR? {start} {count} 1 2", 5.0))
-            if len(chunk) != count or (chunk and len(chunk[0]) != 2):
+        chunk_n = DRR_CHUNK * 2 // cols
+        for start in range(1, min(recorded, grid.n_records) + 1, chunk_n):
+            count = min(chunk_n, grid.n_records - start + 1, recorded - start + 1)
+            tables = " ".join(str(t) for t in range(1, cols + 1))
+            header, chunk = parse_gcs_array(self._q(f"DRR? {start} {count} {tables}", 5.0))
+            if len(chunk) != count or (chunk and len(chunk[0]) != cols):
                 raise DeviceReplyError(
                     f"{self.s.url}: DRR? {start} {count} answered {len(chunk)} rows "
                     f"(NDATA {header.get('NDATA')}, DIM {header.get('DIM')})"
                 )
             rows += chunk
-        data = np.asarray(rows, dtype=float).reshape(-1, 2)
+        data = np.asarray(rows, dtype=float).reshape(-1, cols)
         k = data.shape[0]
+        s = self.s
+        f_n = s.f_n_per_v * data[:, 2] + s.f_offset_n if load_table else np.full(k, math.nan)
         return TimedRecord(
             t_s=np.arange(k, dtype=float) * grid.record_period_s,
             u_v=data[:, 0].copy(),
             x_um=data[:, 1].copy(),
-            f_n=np.full(k, math.nan),
+            f_n=f_n,
             complete=not stopped_by and k >= grid.n_records,
             stopped_by=stopped_by,
             info=dict(info),

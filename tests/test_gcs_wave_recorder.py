@@ -51,9 +51,9 @@ def dev() -> Device:
 def test_parameters_and_sizes_answer_as_spa_defines(dev: Device) -> None:
     assert parse_param(dev.ask("SPA? 1 0x0E000200").rstrip(b"\n"), b"1", 0x0E000200) == pytest.approx(H)
     assert parse_param(dev.ask("SPA? 1 0x13000004").rstrip(b"\n"), b"1", 0x13000004) == 65536
-    assert dev.ask("SPA? 1 0x16000200") == b"1 0x16000200=65536\n"
-    assert dev.ask("SPA? 1 0x16000300") == b"1 0x16000300=2\n"
-    assert dev.ask("TNR?") == b"2\n" and dev.ask("RTR?") == b"1\n" and dev.ask("TWG?") == b"1\n"
+    assert dev.ask("SPA? 1 0x16000200") == b"1 0x16000200=98304\n"  # three tables of 32768
+    assert dev.ask("SPA? 1 0x16000300") == b"1 0x16000300=3\n"
+    assert dev.ask("TNR?") == b"3\n" and dev.ask("RTR?") == b"1\n" and dev.ask("TWG?") == b"1\n"
     assert dev.ask("SPA? 1 0x16000201") == b"" and dev.err() == 54  # unknown parameter: no answer
     dev.ask("SPA 1 0x0E000200 0.001")
     assert dev.err() == 64  # read-only
@@ -140,7 +140,7 @@ def test_sin_p_and_lin_shapes(dev: Device) -> None:
         (["WAV 1 X SIN_P 10 1 1 20 0 5"], 405),  # wave longer than its segment
         (["WAV 1 X PNT 1 1 5", "WSL 1 1", "WGO 1 2"], 406),
         (["WSL 2 1"], 400),
-        (["DRC 3 1 2"], 57),
+        (["DRC 4 1 2"], 57),
         (["DRC 1 2 2"], 58),
         (["DRC 1 1 99"], 17),
         (["DRT 1 9 0"], 17),
@@ -167,7 +167,7 @@ def test_trigger_by_position_changing_command(dev: Device) -> None:
 
 
 def test_recorder_fills_its_table_and_stops() -> None:
-    d = Device(record_max_points=20)
+    d = Device(record_max_points=30)  # three tables of 10
     d.ask("DRC 1 1 2 2 1 14")
     d.ask("WAV 1 X PNT 1 1 50")
     d.ask("WSL 1 1")
@@ -175,7 +175,7 @@ def test_recorder_fills_its_table_and_stops() -> None:
     d.ask("RTR 2")
     d.ask("WGO 1 1")
     d.run(100 * H)
-    assert d.ask("DRL?") == b"1=10 \n2=10\n" and d.ask(b"\x09") == b"1\n"
+    assert d.ask("DRL?") == b"1=10 \n2=10 \n3=0\n" and d.ask(b"\x09") == b"1\n"
     header, _ = parse_gcs_array(d.ask("DRR?"))
     assert header["NDATA"] == "10" and float(header["SAMPLE_TIME"]) == pytest.approx(2 * H)
     d.ask("WGO 1 0")
@@ -193,7 +193,7 @@ def test_hdr_lists_options_as_pipython_reads_them(dev: Device) -> None:
             sections[current] = []
         elif current:
             sections[current].append(line)
-    assert [int(ln.split("=")[0]) for ln in sections["#RecordOptions"]] == [0, 1, 2, 3, 7, 14]
+    assert [int(ln.split("=")[0]) for ln in sections["#RecordOptions"]] == [0, 1, 2, 3, 7, 14, 81]
     assert [int(ln.split("=")[0]) for ln in sections["#TriggerOptions"]] == [0, 1, 2]
     assert any("32768 datapoints per table" in ln for ln in sections["#Additional information"])
 

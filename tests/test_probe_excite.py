@@ -64,7 +64,8 @@ def test_probe_names_the_virtual_gcs_controller(gcs: str) -> None:
     assert r.returncode == 0, r.stderr
     o = one_json(r)
     assert o["device"].startswith("rtloop, virtual GCS 2.0 piezo controller") and o["transport"] == gcs[11:]
-    assert o["samples"] + o["lost"] == 100 and o["mean_n"] is None  # a GCS controller reads no force
+    # the rig's load cell on the controller's analog input 2 (TAV?): the 100 N preload and the load stack
+    assert o["samples"] + o["lost"] == 100 and 50.0 < o["mean_n"] < 250.0
     assert 0 < o["round_trip_us"]["p50"] <= o["round_trip_us"]["p99"] and o["max_rate_hz"] > 0
     assert abs(o["mean_um"]) < 5.0 and o["noise_um"] >= 0.0
 

@@ -94,6 +94,7 @@ REC_REAL_POSITION = 2  # sensor position of the axis (µm), as POS? reports it
 REC_POSITION_ERROR = 3  # target − position (µm)
 REC_PIEZO_VOLTAGE = 7  # output voltage of a piezo channel (V), as VOL? reports it
 REC_OPENLOOP_CONTROL = 14  # open-loop control value of the axis (V): SVA or the wave generator's output
+REC_ANALOG_INPUT = 81  # voltage at an analog input (V), as TAV? reports it (pipython's ANALOG_INPUT_81)
 TRIG_DEFAULT = 0  # recording starts with the wave generator (WGO)
 TRIG_POSITION_CHANGING_COMMAND = 1  # ... or with any command that changes the output (SVA, MOV)
 TRIG_NEXT_COMMAND = 2  # ... or with the next command, then back to the default

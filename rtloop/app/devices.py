@@ -105,14 +105,18 @@ def _serve_gcs(
     mute_at_s: float | None = None,
 ) -> int:
     from drivers.gcs import GcsSettings
-    from sim_backends.virtual.gcs import DEFAULT_PORT, GcsController, GcsServer
+    from sim_backends.virtual.gcs import DEFAULT_PORT, GcsController, GcsServer, LoadCellInput
 
-    s = rig.driver_settings  # a gcs rig names the axis and channel its driver will use
+    s = rig.driver_settings  # a gcs rig names the axis, channel and load-cell input its driver will use
     ids = (s.axis, str(s.channel)) if isinstance(s, GcsSettings) else ("1", "1")
+    load_cell = None
+    if isinstance(s, GcsSettings) and s.ai_f_channel is not None:
+        load_cell = LoadCellInput(str(s.ai_f_channel), s.f_n_per_v, s.f_offset_n)
     endpoint = tcp or ("127.0.0.1", DEFAULT_PORT)
     plant = _rig_plant(rig)
     plant.step(0.0, 0.0)  # compiles (or loads) the plant's kernels now, not during the first request
-    server = GcsServer(GcsController(plant, axis=ids[0], channel=ids[1], mute_at_s=mute_at_s))
+    controller = GcsController(plant, axis=ids[0], channel=ids[1], mute_at_s=mute_at_s, load_cell=load_cell)
+    server = GcsServer(controller)
     info: dict[str, Any] = {"device": "gcs", "rig": str(rig.path)}
     if pty:
         path = server.open_pty()

@@ -13,6 +13,6 @@ pseudo-terminal, with a wave generator and a data recorder on its own servo cloc
 
 from sim_backends.virtual.gcs.controller import GcsController
 from sim_backends.virtual.gcs.server import DEFAULT_PORT, GcsServer
-from sim_backends.virtual.gcs.servo import ServoSettings
+from sim_backends.virtual.gcs.servo import LoadCellInput, ServoSettings
 
-__all__ = ["DEFAULT_PORT", "GcsController", "GcsServer", "ServoSettings"]
+__all__ = ["DEFAULT_PORT", "GcsController", "GcsServer", "LoadCellInput", "ServoSettings"]

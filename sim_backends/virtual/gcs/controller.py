@@ -18,6 +18,8 @@ One axis (``1`` by default) drives the plant's stack through one piezo channel (
 ``SVA``     open-loop control value (stack volts): ``SVA 1 42.0``, servo off only; ``SVA?`` reads it
 ``VOL?``    the stack voltage of piezo channel 1 (V)
 ``POS?``    the sensor position (µm)
+``TAV?``    the voltage at analog input 2 (V): the load-cell amplifier's output when the rig wires one
+            there (``ai_f_channel``), else 0 V
 ``MOV``     closed-loop target (µm), servo on only; ``MOV?`` reads it
 ``ONT?``    on target: servo on and within ``settle_window_um`` of the target
 ``WAV``     wave table definition: ``PNT`` (points), ``SIN_P`` (one sine period), ``LIN`` (a ramp);
@@ -111,6 +113,7 @@ HELP = (
     "SVA? [{<AxisID>}] Get Open-Loop Control Value",
     "SVO {<AxisID> <ServoState>} Set Servo Mode",
     "SVO? [{<AxisID>}] Get Servo Mode",
+    "TAV? [{<AnalogInputID>}] Get Analog Input Voltage",
     "TNR? Get Number Of Record Tables",
     "TWG? Get Number Of Wave Generators",
     "VOL? [{<PiezoChannel>}] Get Voltage Of Output Signal Channel",
@@ -267,6 +270,12 @@ class GcsController(WaveGeneratorCommands, DataRecorderCommands):
             return b""
         return self._values(ids, lambda _: _fmt(self.vol_sample_v))
 
+    def _tav_q(self, args: list[str]) -> bytes:
+        ids = self._axes(args, self.analog_inputs)
+        if ids is None:
+            return b""
+        return self._values(ids, lambda i: _fmt(self.analog_input_v(i)))
+
     def _pos_q(self, args: list[str]) -> bytes:
         ids = self._axes(args)
         if ids is None:
@@ -386,6 +395,7 @@ class GcsController(WaveGeneratorCommands, DataRecorderCommands):
         "SVA?": _sva_q,
         "VOL?": _vol_q,
         "POS?": _pos_q,
+        "TAV?": _tav_q,
         "MOV": _mov,
         "MOV?": _mov_q,
         "ONT?": _ont_q,

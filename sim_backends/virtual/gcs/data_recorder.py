@@ -12,6 +12,7 @@ from drivers.protocols.gcs import (
     E_RECORD_TABLE_DOES_NOT_EXIST,
     E_SOURCE_DOES_NOT_EXIST,
     P_DATA_REC_TABLE_RATE,
+    REC_ANALOG_INPUT,
     REC_NOTHING,
     REC_OPENLOOP_CONTROL,
     REC_PIEZO_VOLTAGE,
@@ -33,6 +34,7 @@ RECORD_OPTIONS: dict[int, str] = {
     REC_POSITION_ERROR: "Position Error of Axis",
     REC_PIEZO_VOLTAGE: "Voltage of Piezo Channel",
     REC_OPENLOOP_CONTROL: "Open-Loop Control of Axis",
+    REC_ANALOG_INPUT: "Voltage of Analog Input",
 }
 TRIGGER_OPTIONS: dict[int, str] = {
     TRIG_DEFAULT: "Default setting (recording starts with the wave generator, WGO)",
@@ -60,7 +62,13 @@ class DataRecorderCommands(ControllerState):
             if option is None or option not in RECORD_OPTIONS:
                 self._set_error(E_PARAM_OUT_OF_RANGE)
                 return b""
-            valid = (self.channel,) if option == REC_PIEZO_VOLTAGE else (self.axis,)
+            valid = (
+                (self.channel,)
+                if option == REC_PIEZO_VOLTAGE
+                else self.analog_inputs
+                if option == REC_ANALOG_INPUT
+                else (self.axis,)
+            )
             if option != REC_NOTHING and source not in valid:
                 self._set_error(E_SOURCE_DOES_NOT_EXIST)
                 return b""

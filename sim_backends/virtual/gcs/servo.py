@@ -34,6 +34,7 @@ from drivers.protocols.gcs import (
     E_WAVE_GENERATOR_INDEX,
     INTERP_LINEAR,
     INTERP_NONE,
+    REC_ANALOG_INPUT,
     REC_NOTHING,
     REC_OPENLOOP_CONTROL,
     REC_PIEZO_VOLTAGE,
@@ -49,6 +50,17 @@ from sim_backends.virtual.plant_link import PlantLike
 
 AXIS = "1"
 CHANNEL = "1"
+ANALOG_INPUTS = ("2",)  # the controller's analog input (TAV?): where a load-cell amplifier is wired
+
+
+@dataclass(frozen=True)
+class LoadCellInput:
+    """A load-cell amplifier wired to analog input ``channel``: F = f_n_per_v·V + f_offset_n, as the
+    rig's ``[driver]`` says (``ai_f_channel``, ``f_n_per_v``, ``f_offset_n``)."""
+
+    channel: str = ANALOG_INPUTS[0]
+    f_n_per_v: float = 100.0
+    f_offset_n: float = 0.0
 
 
 def _int(text: str) -> int | None:
@@ -66,8 +78,8 @@ class ServoSettings:
     settle_window_um: float = 0.05  # ONT? window (µm)
     wave_tables: int = 2
     max_wave_points: int = 65536  # points one wave table holds (0x13000004)
-    record_tables: int = 2  # data recorder tables (0x16000300, TNR?)
-    record_max_points: int = 65536  # points of all recorder tables together (0x16000200)
+    record_tables: int = 3  # data recorder tables (0x16000300, TNR?): control value, position, load cell
+    record_max_points: int = 98304  # points of all recorder tables together (0x16000200): 32768 per table
     max_gap_s: float = 1.0  # an idle silence longer than this advances the plant by this much only
 
 
@@ -110,11 +122,15 @@ class ControllerState:
         axis: str = AXIS,
         channel: str = CHANNEL,
         mute_at_s: float | None = None,
+        load_cell: LoadCellInput | None = None,
     ) -> None:
         self.plant = plant
         self.now = now
         self.axis = axis
         self.channel = channel
+        self.load_cell = load_cell
+        inputs = ANALOG_INPUTS if load_cell is None else (load_cell.channel,)
+        self.analog_inputs = tuple(dict.fromkeys(inputs + ANALOG_INPUTS))
         self.servo = servo or ServoSettings()
         s = self.servo
         lo, hi = plant.u_range_v
@@ -133,6 +149,7 @@ class ControllerState:
         self.u_out_v = 0.0  # output held during the current cycle (V)
         self.x_sample_um = plant.x_um  # sensor sample of the last cycle (µm)
         self.vol_sample_v = plant.u_stack_v  # stack voltage sample of the last cycle (V)
+        self.f_sample_n = plant.f_n  # load-cell sample of the last cycle (N; nan: the plant has none)
         self.wave_tables: dict[int, list[float]] = {i: [] for i in range(1, s.wave_tables + 1)}
         self.generator = WaveGenerator()
         per_table = s.record_max_points // s.record_tables
@@ -171,7 +188,7 @@ class ControllerState:
         u = self.u_out_v = self.sva_v
         if steps > 1:
             plant.step(u, (steps - 1) * h)
-        self.x_sample_um, self.vol_sample_v = plant.x_um, plant.u_stack_v
+        self.x_sample_um, self.vol_sample_v, self.f_sample_n = plant.x_um, plant.u_stack_v, plant.f_n
         plant.step(u, h)
         self.tick = due
 
@@ -200,7 +217,7 @@ class ControllerState:
         plant, h = self.plant, self.servo.servo_period_s
         k = self.tick
         x = plant.x_um
-        self.x_sample_um, self.vol_sample_v = x, plant.u_stack_v
+        self.x_sample_um, self.vol_sample_v, self.f_sample_n = x, plant.u_stack_v, plant.f_n
         g = self.generator
         wave = self._wave_value(k) if g.running else None
         if self.servo_on:
@@ -215,8 +232,8 @@ class ControllerState:
         r = self.recorder
         if r.recording and (k - r.start_tick) % r.rate == 0:
             j = r.count
-            for t, (_, option) in enumerate(r.config):
-                r.data[t, j] = self._record_value(option, x, u)
+            for t, (source, option) in enumerate(r.config):
+                r.data[t, j] = self._record_value(option, source, x, u)
             r.count = j + 1
             if r.count >= r.data.shape[1]:
                 r.recording = False
@@ -224,7 +241,7 @@ class ControllerState:
         self.u_out_v = u
         self.tick = k + 1
 
-    def _record_value(self, option: int, x: float, u: float) -> float:
+    def _record_value(self, option: int, source: str, x: float, u: float) -> float:
         if option == REC_REAL_POSITION:
             return x
         if option == REC_TARGET_POSITION:
@@ -235,7 +252,17 @@ class ControllerState:
             return self.vol_sample_v
         if option == REC_OPENLOOP_CONTROL:
             return u
+        if option == REC_ANALOG_INPUT:
+            return self.analog_input_v(source)
         return 0.0
+
+    def analog_input_v(self, channel: str) -> float:
+        """The voltage at analog input ``channel`` (V): the load-cell amplifier's output where it is
+        wired, 0 V at an open input."""
+        lc, f = self.load_cell, self.f_sample_n
+        if lc is None or channel != lc.channel or not math.isfinite(f):
+            return 0.0
+        return (f - lc.f_offset_n) / lc.f_n_per_v
 
     def tick_if_busy(self) -> None:
         """Run the due servo cycles when something plays (the server's ticker calls this)."""
