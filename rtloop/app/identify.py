@@ -76,9 +76,9 @@ def _fit(
         "seconds": res.seconds,
     }
     if opts.initial_state == "auto":
-        summary["initial_state"] = [
-            {"path": tr.source, **(m or {"first_turn_v": None, "last_turn_v": None, "remanence_um": 0.0})}
-            for tr, m in zip(traces, memory, strict=True)
+        summary["initial_state"] = [  # named as the fit section names the recording (as given, not resolved)
+            {"path": d["path"], **(m or {"first_turn_v": None, "last_turn_v": None, "remanence_um": 0.0})}
+            for d, m in zip(res.data, memory, strict=True)
         ]
     return res.model, fit, summary, (traces, res)
 
