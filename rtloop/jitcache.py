@@ -7,7 +7,9 @@ alone left a cached kernel reading the wrong slots: a merge that grew the hyster
 parameters made the default rig fault at t = 0 on a stale sensor status. The cache folder is therefore
 keyed by the stamps (modification time, size) of every source file a kernel can depend on; the command
 line, the dashboard and the application layer hold no kernel-visible constants and are left out, so that
-editing them does not recompile. ``NUMBA_CACHE_DIR`` set by the user wins.
+editing them does not recompile. ``NUMBA_CACHE_DIR`` set by the user is where these folders go (a fixed
+folder would load stale kernels after such an edit, silently); a process started by rtloop inherits the
+folder its parent chose (``RTLOOP_JITCACHE_DIR`` says it is one).
 """
 
 from __future__ import annotations
@@ -80,14 +82,16 @@ def _prune(current: Path) -> None:
 
 
 def configure() -> None:
-    """Set ``NUMBA_CACHE_DIR`` (unless set) to this source state's folder under the user's cache
-    (``$XDG_CACHE_HOME/rtloop/numba``, else ``~/.cache/rtloop/numba``); numba's default stays when that
-    cannot be written."""
-    if os.environ.get("NUMBA_CACHE_DIR"):
+    """Set ``NUMBA_CACHE_DIR`` to this source state's folder under the user's ``NUMBA_CACHE_DIR``, else
+    under the user's cache (``$XDG_CACHE_HOME/rtloop/numba``, else ``~/.cache/rtloop/numba``); left as it
+    is when rtloop chose it in a parent process, or when the folder cannot be written (numba's default
+    stays then, or the user's folder as given)."""
+    given = os.environ.get("NUMBA_CACHE_DIR")
+    if given and given == os.environ.get("RTLOOP_JITCACHE_DIR"):
         return
     try:
         xdg = os.environ.get("XDG_CACHE_HOME")
-        base = (Path(xdg) if xdg else Path.home() / ".cache") / "rtloop" / "numba"
+        base = Path(given) if given else (Path(xdg) if xdg else Path.home() / ".cache") / "rtloop" / "numba"
         path = cache_dir(package_dirs(), base)
         path.mkdir(parents=True, exist_ok=True)
         os.utime(path)  # in use: not pruned by another source state
@@ -96,7 +100,7 @@ def configure() -> None:
         _prune(path)
     except (OSError, RuntimeError, ValueError, ImportError):
         return
-    os.environ["NUMBA_CACHE_DIR"] = str(path)
+    os.environ["NUMBA_CACHE_DIR"] = os.environ["RTLOOP_JITCACHE_DIR"] = str(path)
     import sys
 
     config = sys.modules.get("numba.core.config")

@@ -43,17 +43,24 @@ def test_a_layout_change_elsewhere_changes_the_folder(tmp_path: Path) -> None:
     assert jitcache.cache_dir(_pkgs(tmp_path), base) == second
 
 
-def test_the_users_setting_wins_and_the_default_is_under_the_cache_home(tmp_path: Path) -> None:
+def test_the_folder_is_under_the_users_setting_or_the_cache_home(tmp_path: Path) -> None:
     code = (
         "import os, rtloop, numba.core.config as c; print(os.environ['NUMBA_CACHE_DIR']); print(c.CACHE_DIR)"
     )
-    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    env = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "RTLOOP_JITCACHE_DIR")}
     env["XDG_CACHE_HOME"] = str(tmp_path / "xdg")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     mine, numbas = out.stdout.split()
     assert mine == numbas and Path(mine).is_relative_to(tmp_path / "xdg" / "rtloop" / "numba")
     # keyed by the installed packages' sources: the same folder the test process computes
     assert Path(mine).name == jitcache.fingerprint(jitcache.package_dirs())
+    # the user's folder is the base: a fixed folder would serve stale kernels after an edit elsewhere
     env["NUMBA_CACHE_DIR"] = str(tmp_path / "own")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
-    assert out.stdout.split() == [str(tmp_path / "own")] * 2
+    mine, numbas = out.stdout.split()
+    assert mine == numbas and Path(mine).is_relative_to(tmp_path / "own")
+    assert Path(mine).name == jitcache.fingerprint(jitcache.package_dirs())
+    # a process started by rtloop (an executor's worker, a virtual device) keeps its parent's folder
+    env.update(NUMBA_CACHE_DIR=mine, RTLOOP_JITCACHE_DIR=mine)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == [mine, mine]
