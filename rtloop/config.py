@@ -198,6 +198,17 @@ class ControllerConfig(Section):
         "planned", description="rate of the inverse's weights: of the planned voltage, or of the output"
     )
     xdot_tau_s: float = Field(2e-4, ge=0.0, description="low-pass of the dx/dt estimate (s)")
+    delay_compensation: Literal["none", "smith"] = Field(
+        "none",
+        description="quasistatic preset: the integrators take the error predicted without the loop's delay "
+        "(the model's input delay + half a period + lag_s), a Smith predictor; not in the paper",
+    )
+    delay_lag_s: float = Field(
+        0.0,
+        ge=-1e-3,
+        le=1e-2,
+        description="delay compensation: added to the model's input delay and the half-period hold (s)",
+    )
     load_compensation: Literal["auto", "compliance", "none"] = Field(
         "auto", description="add F/k_s to H: auto = when the model has no load branch"
     )
@@ -207,6 +218,15 @@ class ControllerConfig(Section):
     kd_v_s_per_um: float = Field(0.0, description="PID derivative gain (V·s/µm)")
     d_filter_s: float = Field(1e-4, ge=0.0, description="PID derivative low-pass (s)")
     bias_v: float = Field(0.0, description="PID output bias (V)")
+
+    @model_validator(mode="after")
+    def _delay_compensation(self) -> ControllerConfig:
+        if self.delay_compensation != "none" and self.preset != "quasistatic":
+            raise ValueError(
+                f"delay_compensation = {self.delay_compensation!r} needs preset = 'quasistatic' (the law "
+                f"that integrates the error), not {self.preset!r}"
+            )
+        return self
 
 
 # --------------------------------------------------------------------------------------------- driver

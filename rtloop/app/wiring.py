@@ -75,6 +75,8 @@ def mrac_settings(cfg: ControllerConfig, period_s: float, u_min_v: float, u_max_
         u_min_v=u_min_v,
         u_max_v=u_max_v,
         load_compliance=None if cfg.load_compensation == "auto" else cfg.load_compensation == "compliance",
+        delay_compensation=cfg.delay_compensation,
+        delay_lag_s=cfg.delay_lag_s,
     )
 
 

@@ -37,7 +37,9 @@ C_T = 12  # nominal period (s)
 C_UMIN, C_UMAX = 13, 14  # output limits (V), for conditional integration (anti-windup)
 C_CAB = 15
 C_RATE_PLANNED = 16  # 1: the inverse's rate-dependent weights follow the planned (feedforward) voltage
-C_HEADER = 17
+C_SMITH = 17  # 1: delay compensation (a Smith predictor: an addition to the paper, see rtloop.control.mrac)
+C_SP_DELAY = 18  # its delay τ_p (s): the model's input delay + half a period + delay_lag_s
+C_HEADER = 19
 
 # controller state
 X_INIT, X_TPREV, X_XPREV, X_XDOT, X_I1, X_I2 = 0, 1, 2, 3, 4, 5
@@ -45,7 +47,11 @@ X_NREFS = 6  # reference samples kept (up to 4) for the trajectory's derivatives
 X_XM, X_XMD, X_XMDD, X_E, X_E1, X_H, X_U = 9, 10, 11, 12, 13, 14, 15
 X_R0, X_R1, X_R2, X_R3 = 16, 17, 18, 19  # the last four reference samples, newest first
 X_T0, X_T1, X_T2, X_T3 = 20, 21, 22, 23  # and their times
-X_HEADER = 24
+X_EP = 24  # the error the integrators take: e, or with delay compensation the predicted error ê (µm)
+X_SP_I, X_SP_N = 25, 26  # the correction history's newest slot and its number of entries
+X_HEADER = 27
+# after the header: the reference model's state and its scratch (2n), then the correction history of the
+# delay compensation: its times (s), then its values (µm), a ring of equal halves (none when it is off)
 
 
 @numba.njit(cache=True)
@@ -82,6 +88,44 @@ def trajectory_derivatives(cs: FloatArray, r: float, t: float) -> tuple[float, f
     d1 += f0123 * (t0 - t1) * (t0 - t2)
     d2 += 2.0 * f0123 * ((t0 - t1) + (t0 - t2))
     return d1, d2
+
+
+@numba.njit(cache=True)
+def past_correction(cs: FloatArray, o: int, t: float, delay_s: float) -> float:
+    """The applied correction c_a (µm) as it was ``delay_s`` before ``t``, from the history at ``cs[o:]``
+    of the ticks before this one: linear between the ticks around t − delay_s, the newest when the delay
+    is shorter than a tick (x cannot answer this tick's output yet), zero before the history begins (a
+    reset or a takeover: no correction had been applied)."""
+    n = (cs.shape[0] - o) // 2
+    filled = int(cs[X_SP_N])
+    if n < 1 or filled < 1:
+        return 0.0
+    tq = t - delay_s
+    j = int(cs[X_SP_I])
+    t_new, c_new = cs[o + j], cs[o + n + j]
+    if t_new <= tq:
+        return c_new
+    for _ in range(filled - 1):
+        j = (j - 1 + n) % n
+        tj, cj = cs[o + j], cs[o + n + j]
+        if tj <= tq:
+            return cj + (tq - tj) / (t_new - tj) * (c_new - cj)
+        t_new, c_new = tj, cj
+    return 0.0
+
+
+@numba.njit(cache=True)
+def push_correction(cs: FloatArray, o: int, t: float, c: float) -> None:
+    """Record this tick's applied correction ``c`` (µm) at time ``t`` (s) in the history at ``cs[o:]``."""
+    n = (cs.shape[0] - o) // 2
+    if n < 1:
+        return
+    i = (int(cs[X_SP_I]) + 1) % n
+    cs[o + i] = t
+    cs[o + n + i] = c
+    cs[X_SP_I] = i
+    if cs[X_SP_N] < n:
+        cs[X_SP_N] += 1.0
 
 
 @numba.njit(cache=True)
@@ -157,6 +201,7 @@ def mrac_step(
     ed = xdot - xmd
     e1 = ed + k * e  # e1 = ẋ − α, α = −k e + ẋ_m (20)
     preset = int(cp[C_PRESET])
+    ei = e  # the error the integrators take
     comp = Fv / cp[C_KS] if (cp[C_LOADCOMP] > 0.5 and have_f) else 0.0
     if preset == PRESET_QUASISTATIC:
         # x = H − F/k_s below the first resonance, dynamically extended: w = d²H/dt², a = −F̈/k_s, b = 1,
@@ -164,7 +209,20 @@ def mrac_step(
         # x_m(t + τ) ≈ x_m + τ ẋ_m + τ²/2 ẍ_m leads the target by the rig's delay τ.
         lead = cp[C_LEAD]
         H_ff = xm + lead * xmd + 0.5 * lead * lead * xmdd + comp
-        H = H_ff - (k + s) * cs[X_I1] - (1.0 + k * s) * cs[X_I2]
+        if cp[C_SMITH] > 0.5:
+            # delay compensation (not in the paper; see rtloop.control.mrac): x(t) answers the correction
+            # applied τ_p ago, so the integrators take the error of the undelayed design model,
+            # ê = e − c(t) + c_a(t − τ_p), and the applied correction leads by τ_p as x_m does:
+            # c_a = c + τ_p ċ, ċ = (k + s) ê + (1 + k s) ∫ê exactly (no differentiation)
+            o_sp = o_xr + 2 * n
+            tau_p = cp[C_SP_DELAY]
+            c = (k + s) * cs[X_I1] + (1.0 + k * s) * cs[X_I2]
+            ei = e - c + past_correction(cs, o_sp, t, tau_p)
+            ca = c + tau_p * ((k + s) * ei + (1.0 + k * s) * cs[X_I1])
+            push_correction(cs, o_sp, t, ca)
+            H = H_ff - ca
+        else:
+            H = H_ff - (k + s) * cs[X_I1] - (1.0 + k * s) * cs[X_I2]
     elif preset == PRESET_STAGE:
         H_ff = math.nan
         # mass–spring–damper: a = −(k_s x + c ẋ + F)/m, b = k_s/m; (24) generalised
@@ -194,13 +252,14 @@ def mrac_step(
     if preset == PRESET_QUASISTATIC:
         # integrate after use (explicit Euler); hold the integrators while the output is past the limits
         # (conditional integration) so they do not wind up against the clamp
-        saturated = (u >= cp[C_UMAX] and e < 0.0) or (u <= cp[C_UMIN] and e > 0.0)
+        saturated = (u >= cp[C_UMAX] and ei < 0.0) or (u <= cp[C_UMIN] and ei > 0.0)
         if not saturated:
             # after skipped ticks, integrate over at most 1/(k + s): a longer explicit-Euler step of the
             # high-gain integrators would overshoot (their discrete stability needs (k + s)·dt < 2)
             di = dt if dt * (k + s) <= 1.0 else 1.0 / (k + s)
             cs[X_I2] += cs[X_I1] * di
-            cs[X_I1] += e * di
+            cs[X_I1] += ei * di
+    cs[X_EP] = ei
     cs[X_XM] = xm
     cs[X_XMD] = xmd
     cs[X_XMDD] = xmdd
@@ -224,7 +283,8 @@ def mrac_retune(
 ) -> None:
     """New gains k, s and lead at a tick boundary (``MracController.retune``): the lead is the model's
     input delay ``aux[0]`` + half a period + ``lag_s`` (``lead`` False: none); when ``active``, the
-    quasistatic law keeps its output (its second integrator is rescaled)."""
+    quasistatic law keeps its output (its second integrator is rescaled, so the correction's history
+    stays valid; the delay compensation's delay is not a live setting)."""
     lead_s = (aux[0] + 0.5 * cp[C_T] + lag_s) if lead else 0.0
     if active and int(cp[C_PRESET]) == PRESET_QUASISTATIC and cs[X_INIT] > 0.5:
         k0, s0, l0 = cp[C_K], cp[C_S], cp[C_LEAD]
@@ -262,6 +322,7 @@ def mrac_take_over(
         if int(ocp[C_PRESET]) != int(cp[C_PRESET]):
             cs[X_I1] = 0.0
             cs[X_I2] = 0.0
+            cs[X_SP_N] = 0.0  # the correction's history was the other law's
         return
     cs[:] = 0.0
     n = int(cp[C_NREF])

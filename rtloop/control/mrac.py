@@ -33,6 +33,16 @@ F > 0 (N) pushes x down. Presets of the design model (``preset``):
   such as a step, has no derivatives to lead with). The integrators are held while the output is
   beyond the voltage limits (conditional integration), so they never wind up against the clamp.
 
+Delay compensation (``delay_compensation = "smith"``; not in the paper, which has no delay in (13)–(24)):
+x(t) answers the command of τ_p ago (τ_p: the model's input delay + half a period + ``delay_lag_s``),
+which sets the crossover of the integrating law and makes it amplify the inverse's error near it. The
+quasistatic law's correction c = (k + s)∫ê + (1 + k s)∬ê is then applied as c_a = c + τ_p ċ (it leads by
+the delay, as x_m does; ċ = (k + s) ê + (1 + k s)∫ê, no differentiation), and the integrators take the
+error a Smith predictor gives, ê = e − c(t) + c_a(t − τ_p), the error of the design model without the
+delay (a disturbance d on x gives ê = d − c whatever τ_p, and x − x_m = d − c_a(t − τ_p)). With it off the
+law is bit for bit the one above. History: the applied corrections of the last τ_p (a ring in the state,
+linear between ticks); retuning k, s rescales ∬ê so that c is kept.
+
 The rate-dependent inverse weights (27)–(29) are taken "at the current rate": by default the rate of the
 planned voltage, i.e. of a second inverse that follows the feedforward target alone (``inverse_rate =
 "planned"``); with ``"output"`` the rate of the voltage actually sent. The first keeps the feedback out of
@@ -50,6 +60,7 @@ the reference model is advanced at the nominal period.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -76,7 +87,7 @@ class MracSettings:
     """Gains k, s (1/s); k_s (N/µm), m (kg), c (N·s/µm) of the design model; extra lead (s); ẋ filter (s);
     the reference model (transfer function num/den, or the trajectory itself); period T (s); voltage
     limits (V) for anti-windup; whether to add the compliance term F/k_s (None: when the model has no
-    load branch)."""
+    load branch); the delay compensation of the quasistatic law (``"smith"``; not in the paper)."""
 
     preset: Preset = "quasistatic"
     k: float = 21.0
@@ -95,6 +106,8 @@ class MracSettings:
     u_min_v: float = -1e9
     u_max_v: float = 1e9
     load_compliance: bool | None = None
+    delay_compensation: Literal["none", "smith"] = "none"
+    delay_lag_s: float = 0.0
 
 
 class MracController:
@@ -109,6 +122,9 @@ class MracController:
             raise ValueError(f"unknown preset {st.preset!r}; expected one of {', '.join(_PRESETS)}")
         if not (st.k > 0 and st.s > 0):
             raise ValueError("gains k and s must be > 0")
+        smith = st.delay_compensation != "none"
+        if smith and st.preset not in ("quasistatic", "feedforward"):
+            raise ValueError("delay compensation is for the quasistatic preset (the law that integrates e)")
         ref = discretise(st.num, st.den, st.period_s) if st.reference_kind == "transfer_function" else None
         n = ref.order if ref is not None else 0
         # the lead of the feedforward: the model's input delay (identified with the hysteresis), half a
@@ -126,6 +142,8 @@ class MracController:
         cp[CK.C_TAUD] = st.xdot_tau_s
         compliance = st.load_compliance if st.load_compliance is not None else model.h2 is None
         cp[CK.C_LOADCOMP] = 1.0 if compliance else 0.0
+        cp[CK.C_SMITH] = 1.0 if smith else 0.0
+        cp[CK.C_SP_DELAY] = max(0.0, model.input_delay_s + 0.5 * st.period_s + st.delay_lag_s)
         cp[CK.C_REFKIND] = CK.REF_TRANSFER_FUNCTION if ref is not None else CK.REF_TRAJECTORY
         cp[CK.C_NREF] = n
         cp[CK.C_T] = st.period_s
@@ -143,7 +161,9 @@ class MracController:
         # ``_aux`` holds the model's input delay (for a change of lead) and that state after it
         self._rest = ref.initial_state(1.0) if ref is not None else np.zeros(0)
         self._aux = np.concatenate([[model.input_delay_s], np.asarray(self._rest, dtype=np.float64)])
-        self._cs = np.zeros(CK.X_HEADER + 2 * self._n_ref)
+        # the applied correction's history of the delay compensation: its delay in ticks, and a margin
+        n_hist = math.ceil(cp[CK.C_SP_DELAY] / st.period_s) + 3 if smith else 0
+        self._cs = np.zeros(CK.X_HEADER + 2 * self._n_ref + 2 * n_hist)
         self._hp, self._hs = self.model.pack()
         self._hs_ff = self._hs.copy()
         self.reset()
@@ -223,6 +243,12 @@ class MracController:
     def e_um(self) -> float:
         """Tracking error e = x − x_m (µm) of the last step (18)."""
         return float(self._cs[CK.X_E])
+
+    @property
+    def e_integrated_um(self) -> float:
+        """The error the integrators took in the last step (µm): e, or with delay compensation the
+        predicted error ê = e − c(t) + c(t − τ_p)."""
+        return float(self._cs[CK.X_EP])
 
     @property
     def e1_um_per_s(self) -> float:
