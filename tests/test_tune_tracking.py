@@ -58,18 +58,42 @@ def test_a_neighbour_that_faults_or_blows_up_rings() -> None:
     ns = neighbours({"k": 100.0, "s": 10.0}, ("k", "s"))
     assert {(n["k"], n["s"]) for n in ns} == {(120.0, 10.0), (80.0, 10.0), (100.0, 12.0), (100.0, 8.0),
                                               (120.0, 12.0)}  # fmt: skip
+    # with the delay compensation its delay also moves ±30 µs, the gains kept
+    p = {"k": 100.0, "s": 10.0, "delay_lag_s": -9e-5}
+    ns = neighbours(p, ("k", "s"), [{"delay_lag_s": 3e-5}, {"delay_lag_s": -3e-5}])
+    assert len(ns) == 7
+    assert {n["delay_lag_s"] for n in ns if (n["k"], n["s"]) == (100.0, 10.0)} == {-6e-5, -1.2e-4}
 
 
 @pytest.mark.timeout(600)
 def test_tune_tracking_chooses_gains_and_checks_their_margin() -> None:
     r = run_cli("tune", str(CONFIGS / "sim.toml"), "--criterion", "tracking", "--k-grid", "1500:3000:1500",
-                "--s-grid", "90:90:1", "--lag-grid", "0", "--json", timeout=600)  # fmt: skip
+                "--s-grid", "90:90:1", "--lag-grid", "0", "--set", "controller.delay_compensation='none'",
+                "--json", timeout=600)  # fmt: skip
     assert r.returncode == 0, r.stderr
     obj = json.loads(r.stdout)
     assert obj["criterion"] == "tracking" and obj["k"] in (1500.0, 3000.0) and obj["s"] == 90.0
     assert len(obj["margin"]) == 5 and all(m["ok"] for m in obj["margin"])
     assert {m["k"] for m in obj["margin"]} == {obj["k"], 1.2 * obj["k"], 0.8 * obj["k"]}
     assert len(obj["bands_um"]) == 6 and obj["merit_um"] < 1.0
+    assert "delay_lag_s" not in obj
+
+
+@pytest.mark.timeout(600)
+def test_with_the_delay_compensation_the_search_also_chooses_its_delay() -> None:
+    """Each (k, s) is tried at every delay of DELAY_LAG_GRID_S, and the margin also moves that delay
+    ±30 µs."""
+    from rtloop.app.tune_tracking import DELAY_LAG_GRID_S
+
+    r = run_cli("tune", str(CONFIGS / "sim.toml"), "--criterion", "tracking", "--k-grid", "4000:4000:1",
+                "--s-grid", "480:480:1", "--lag-grid", "0", "--set", "controller.delay_compensation='smith'",
+                "--json", timeout=600)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    obj = json.loads(r.stdout)
+    assert obj["delay_lag_s"] in DELAY_LAG_GRID_S and obj["evaluated"] >= len(DELAY_LAG_GRID_S) + 7
+    assert len(obj["margin"]) == 7 and all(m["ok"] for m in obj["margin"])
+    shifted = {round(m["delay_lag_s"] - obj["delay_lag_s"], 9) for m in obj["margin"]}
+    assert shifted == {0.0, 3e-5, -3e-5}
 
 
 def test_a_lag_grid_without_the_tracking_criterion_is_one_line() -> None:

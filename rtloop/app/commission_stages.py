@@ -332,6 +332,7 @@ def stage_tune(ctx: Context) -> dict[str, Any]:
     rig = ctx.rig(replace=replace)
     rate = 1.0 / rig.config.loop.period_s
     test = TT.tracking_test_for(rig, sweep_s=1.2 if ctx.quick else 2.0)
+    smith = rig.config.controller.delay_compensation != "none"
 
     own = [o for o in ctx.overrides if not (replace and o.strip().startswith("driver."))]
 
@@ -382,7 +383,7 @@ def stage_tune(ctx: Context) -> dict[str, Any]:
             base(best),
             replace,
             k_grid,
-            TT.S_FRACTIONS[1:3] if ctx.quick else TT.S_FRACTIONS,
+            ((TT.SMITH_S_FRACTIONS[1:] if smith else TT.S_FRACTIONS[1:3]) if ctx.quick else None),
             (-3e-5, 0.0) if ctx.quick else TT.LAG_GRID_S,
             test,
             workers,
@@ -534,6 +535,8 @@ def stage_write(ctx: Context) -> dict[str, Any]:
         "controller.lag_s": (p.get("lag_s", rig.config.controller.lag_s), why_tune),
         "controller.reference_model.kind": ("trajectory", "x_m = x_d: track the planned trajectory"),
     }
+    if "delay_lag_s" in p:
+        values["controller.delay_lag_s"] = (p["delay_lag_s"], why_tune)
     header = [
         f"The effective rig of {cmd}",
         f"commissioned {time.strftime('%Y-%m-%d %H:%M:%S')}",

@@ -9,11 +9,13 @@ multisine (not locked to x_d, unlike the paper's Tables). The reference model is
 model; the virtual clock); the figure of merit is the mean over six log-spaced bands of the sweep of the
 RMS of x − x_d (µm), after ``settle_s``.
 
-Search: a grid over k (log-spaced, scaled with the loop rate) × s (fractions of k), then the lead beyond
-the model's delay (``lag_s``) at the best pair, then the stability margin: in order of merit, a candidate
-is kept only when each of (1.2k, s), (0.8k, s), (k, 1.2s), (k, 0.8s) and (1.2k, 1.2s) runs without
-ringing — no fault, a finite output, an error within twice the candidate's and, above the band, within
-three times the candidate's (an oscillation near the loop's crossover shows there first).
+Search: a grid over k (log-spaced, scaled with the loop rate) × s (fractions of k) (× the delay
+compensation's ``delay_lag_s`` when the rig has it on), then the lead beyond the model's delay
+(``lag_s``) at the best pair, then the stability margin: in order of merit (up to six gain pairs; the
+same pair at another lead or delay is not tried again), a candidate is kept only when
+each of (1.2k, s), (0.8k, s), (k, 1.2s), (k, 0.8s) and (1.2k, 1.2s) (and ``delay_lag_s`` ± 30 µs) runs
+without ringing — no fault, a finite output, an error within twice the candidate's and, above the band,
+within three times the candidate's (an oscillation near the loop's crossover shows there first).
 
 The PID baseline of ``rtloop bench paper --rig`` is chosen on the same test (:func:`tune_pid`).
 """
@@ -44,6 +46,13 @@ K_FRACTIONS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4)
 S_FRACTIONS = (0.03, 0.06, 0.12, 0.25)
 """s grid as fractions of k."""
 LAG_GRID_S = (-6e-5, -3e-5, 0.0, 3e-5)
+SMITH_S_FRACTIONS = (0.12, 0.25, 0.5)
+"""s grid as fractions of k with the delay compensation (its undelayed loop takes a larger k s)."""
+DELAY_LAG_GRID_S = (-1.2e-4, -9e-5, -6e-5, -3e-5, 0.0)
+"""With the delay compensation, its delay beyond the model's input delay and the half-period hold (s):
+searched with k and s (an identified input delay also absorbs the phase of what the model lacks)."""
+DELAY_MARGIN_S = 3e-5
+"""The delay compensation's delay must also hold ±30 µs off without ringing."""
 
 
 @dataclass(frozen=True)
@@ -245,10 +254,12 @@ def rings(r: TrackResult, nominal: TrackResult) -> bool:
     return r.merit_um > 2.0 * nominal.merit_um or r.above_band_um > 3.0 * max(nominal.above_band_um, 1e-6)
 
 
-def neighbours(p: dict[str, float], keys: tuple[str, str]) -> list[dict[str, float]]:
-    """±20 % on each of ``keys`` and +20 % on both."""
+def neighbours(
+    p: dict[str, float], keys: tuple[str, str], shifts: Sequence[dict[str, float]] = ()
+) -> list[dict[str, float]]:
+    """±20 % on each of ``keys`` and +20 % on both; then each of ``shifts`` added to ``p``."""
     a, b = keys
-    out = []
+    out = [{**p, **{key: round(p[key] + d, 9) for key, d in sh.items()}} for sh in shifts]
     for fa, fb in (
         (1 + MARGIN, 1),
         (1 - MARGIN, 1),
@@ -291,7 +302,11 @@ class TrackingTuneResult:
 
 
 def _search(
-    ev: Evaluator, grid: list[dict[str, float]], extra: list[dict[str, float]] | None, keys: tuple[str, str]
+    ev: Evaluator,
+    grid: list[dict[str, float]],
+    extra: list[dict[str, float]] | None,
+    keys: tuple[str, str],
+    shifts: Sequence[dict[str, float]] = (),
 ) -> tuple[dict[str, float], TrackResult, list[TrackResult], list[dict[str, float]]]:
     results = ev(grid)
     if extra:
@@ -302,10 +317,14 @@ def _search(
         raise BadInputError("tune", "--criterion tracking", "no candidate tracked the sweep without a fault")
     rejected: list[dict[str, float]] = []
     a, b = keys
-    for cand in ranked[:6]:
+    tried = 0
+    for cand in ranked:
+        if tried == 6:
+            break
         if any(r[a] == cand.params[a] and r[b] == cand.params[b] for r in rejected):
-            continue  # the same gains at another lead: their neighbours ring just the same
-        margin = ev(neighbours(cand.params, keys))
+            continue  # the same gains at another lead or delay: their neighbours ring just the same
+        tried += 1
+        margin = ev(neighbours(cand.params, keys, shifts))
         if not any(rings(r, cand) for r in margin):
             return cand.params, cand, margin, rejected
         rejected.append(cand.params)
@@ -319,7 +338,7 @@ def tune_tracking(
     overrides: Sequence[str] = (),
     replace: dict[str, Any] | None = None,
     k_grid: Sequence[float] | None = None,
-    s_fractions: Sequence[float] = S_FRACTIONS,
+    s_fractions: Sequence[float] | None = None,
     lag_grid: Sequence[float] = LAG_GRID_S,
     test: TrackingTest | None = None,
     workers: int | None = None,
@@ -329,7 +348,8 @@ def tune_tracking(
 ) -> TrackingTuneResult:
     """The tracking search for the MRAC (see the module docstring). ``replace``: whole rig-file sections
     swapped in (``{"driver": {"kind": "sim"}}``: tune on the rig's twin); ``s_grid``: s values (1/s)
-    instead of the fractions of k."""
+    instead of the fractions of k (default :data:`S_FRACTIONS`, with the delay compensation
+    :data:`SMITH_S_FRACTIONS` and :data:`DELAY_LAG_GRID_S`)."""
     from rtloop.app.wiring import build_controller
     from rtloop.config import load_rig
 
@@ -340,10 +360,16 @@ def tune_tracking(
     test = test or tracking_test_for(rig)
     rate = 1.0 / rig.config.loop.period_s
     ks = list(k_grid) if k_grid else [round(f * rate, 6) for f in K_FRACTIONS]
+    smith = rig.config.controller.delay_compensation != "none"
     if s_grid:
         grid = [{"k": k, "s": float(sv)} for k in ks for sv in s_grid]
     else:
-        grid = [{"k": k, "s": round(k * f, 6)} for k in ks for f in s_fractions]
+        fr = s_fractions or (SMITH_S_FRACTIONS if smith else S_FRACTIONS)
+        grid = [{"k": k, "s": round(k * f, 6)} for k in ks for f in fr]
+    shifts: list[dict[str, float]] = []
+    if smith:
+        grid = [{**g, "delay_lag_s": d} for g in grid for d in DELAY_LAG_GRID_S]
+        shifts = [{"delay_lag_s": DELAY_MARGIN_S}, {"delay_lag_s": -DELAY_MARGIN_S}]
     extra = [{"lag_s": lag} for lag in lag_grid]
     n_workers = workers or os.cpu_count() or 1
     own = executor is None
@@ -353,7 +379,7 @@ def tune_tracking(
             ref, load = write_test_files(test, rig.config.loop.period_s, Path(tmp))
             base = [*overrides, "controller.kind='mrac'"]
             ev = Evaluator(str(rig_path), base, replace, test, (str(ref), str(load)), ex, n_workers, progress)
-            params, best, margin, rejected = _search(ev, grid, extra, ("k", "s"))
+            params, best, margin, rejected = _search(ev, grid, extra, ("k", "s"), shifts)
     finally:
         if own:
             ex.shutdown()
@@ -361,8 +387,11 @@ def tune_tracking(
     return TrackingTuneResult(params, best, margin, test, len(ev.done), rejected, ev.done)
 
 
-def tracking_evaluations(n_k: int, n_s: int, n_lag: int) -> int:
-    """Runs :func:`tune_tracking` makes when the first candidate passes its margin check."""
+def tracking_evaluations(n_k: int, n_s: int, n_lag: int, smith: bool = False) -> int:
+    """Runs :func:`tune_tracking` makes when the first candidate passes its margin check (``smith``: the
+    delay compensation on, so the grid also spans its delay)."""
+    if smith:
+        return n_k * n_s * len(DELAY_LAG_GRID_S) + n_lag - 1 + 7
     return n_k * n_s + n_lag - 1 + 5
 
 

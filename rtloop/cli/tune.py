@@ -89,6 +89,7 @@ def tracking(args: argparse.Namespace) -> int:
         K_FRACTIONS,
         LAG_GRID_S,
         S_FRACTIONS,
+        SMITH_S_FRACTIONS,
         tracking_evaluations,
         tune_tracking,
     )
@@ -99,7 +100,11 @@ def tracking(args: argparse.Namespace) -> int:
     lags = floats("--lag-grid", args.lag_grid)
     if lags is not None and (not lags or any(not (-1e-3 <= v <= 1e-2) for v in lags)):
         raise BadInputError("--lag-grid", args.lag_grid, "expected lags in -0.001 … 0.01 s")
-    n = tracking_evaluations(len(ks or K_FRACTIONS), len(ss or S_FRACTIONS), len(lags or LAG_GRID_S))
+    from rtloop.config import load_rig
+
+    smith = load_rig(args.rig, args.overrides).config.controller.delay_compensation != "none"
+    n_s = len(ss or (SMITH_S_FRACTIONS if smith else S_FRACTIONS))
+    n = tracking_evaluations(len(ks or K_FRACTIONS), n_s, len(lags or LAG_GRID_S), smith)
     spec = executor_spec(args)
     with progress_bar(args, n, "tune", "run") as bar, open_executor(spec) as fan:
         res = tune_tracking(
@@ -107,7 +112,7 @@ def tracking(args: argparse.Namespace) -> int:
             args.overrides,
             None,
             ks,
-            S_FRACTIONS,
+            None,
             tuple(lags) if lags is not None else LAG_GRID_S,
             workers=fan.workers,
             executor=fan.executor,
@@ -118,7 +123,9 @@ def tracking(args: argparse.Namespace) -> int:
     b = res.best
     edges = res.test.band_edges()
     text = (
-        f"best k = {p['k']:g}, s = {p['s']:g}, lag_s = {p.get('lag_s', 0.0):g}: mean band RMSE "
+        f"best k = {p['k']:g}, s = {p['s']:g}, lag_s = {p.get('lag_s', 0.0):g}"
+        + (f", delay_lag_s = {p['delay_lag_s']:g}" if "delay_lag_s" in p else "")
+        + ": mean band RMSE "
         f"{b.merit_um:.4f} µm, worst band {b.worst_band_um:.4f} µm ({edges[0]:.3g}–{edges[-1]:.3g} Hz log "
         f"sweep, ±{res.test.amplitude_um:g} µm about {res.test.centre_um:g} µm)\n"
         f"  ±20 % on k and s: {', '.join(f'{r.merit_um:.4f}' for r in res.margin)} µm, none rings; "
