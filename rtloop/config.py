@@ -209,6 +209,9 @@ class ControllerConfig(Section):
         le=1e-2,
         description="delay compensation: added to the model's input delay and the half-period hold (s)",
     )
+    delay_filter_s: float = Field(
+        0.0, ge=0.0, le=1e-3, description="delay compensation: low-pass of the error in its lead (s)"
+    )
     load_compensation: Literal["auto", "compliance", "none"] = Field(
         "auto", description="add F/k_s to H: auto = when the model has no load branch"
     )

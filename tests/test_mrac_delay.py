@@ -25,7 +25,12 @@ def _disturbance(n: int) -> float:
 
 
 def _delayed_loop(
-    delay_ticks: int, compensate: bool, n: int = 4000, k: float = 3000.0, s: float = 1500.0
+    delay_ticks: int,
+    compensate: bool,
+    n: int = 4000,
+    k: float = 3000.0,
+    s: float = 1500.0,
+    filter_s: float = 0.0,
 ) -> dict[str, np.ndarray]:
     """The quasistatic MRAC against x_k = P[u_{k−D}] + d_k: P its own hysteresis model (so the inverse is
     exact), D ticks of pure delay; the compensation's delay set to D ticks (the model has none)."""
@@ -39,6 +44,7 @@ def _delayed_loop(
         reference_kind="trajectory",
         delay_compensation="smith" if compensate else "none",
         delay_lag_s=delay_ticks * T - 0.5 * T,
+        delay_filter_s=filter_s,
     )
     ctrl = MracController(model, st)
     m = Measurement()
@@ -59,11 +65,15 @@ def _delayed_loop(
     return {key: np.asarray(v) for key, v in out.items()}
 
 
-def test_with_compensation_the_integrators_see_the_undelayed_error_whatever_the_delay() -> None:
+@pytest.mark.parametrize("filter_s", [0.0, 1.5e-4])
+def test_with_compensation_the_integrators_see_the_undelayed_error_whatever_the_delay(
+    filter_s: float,
+) -> None:
     """ê = e − c(t) + c_a(t − τ_p) is the error of the undelayed design model, d − c: the same sequence
-    for a delay of 1, 3 or 6 ticks; the error x − x_d is the disturbance less the correction applied D
-    ticks before (c_a = x_d − H on a constant reference), which leads by the delay (c_a = c + τ_p ċ)."""
-    runs = {d: _delayed_loop(d, True) for d in (1, 3, 6)}
+    for a delay of 1, 3 or 6 ticks, with or without the lead's low-pass; the error x − x_d is the
+    disturbance less the correction applied D ticks before (c_a = x_d − H on a constant reference),
+    which leads by the delay (c_a = c + τ_p ċ)."""
+    runs = {d: _delayed_loop(d, True, filter_s=filter_s) for d in (1, 3, 6)}
     for d in (3, 6):
         np.testing.assert_allclose(runs[d]["e_hat"], runs[1]["e_hat"], atol=1e-9)
     for d, r in runs.items():
@@ -73,6 +83,8 @@ def test_with_compensation_the_integrators_see_the_undelayed_error_whatever_the_
     # 300 Hz tone is attenuated, more than by the law without it at its own tuned gains (k = 3000, s = 90)
     for r in runs.values():
         assert abs(float(np.mean(r["e"][2000:]))) < 1e-3
+    if filter_s > 0.0:
+        return
     tone = 0.2 / math.sqrt(2)
     plain = float(np.std(_delayed_loop(3, False, k=3000.0, s=90.0)["e"][2000:]))
     assert float(np.std(runs[3]["e"][2000:])) < min(0.6 * tone, 0.75 * plain)

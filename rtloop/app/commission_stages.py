@@ -535,8 +535,9 @@ def stage_write(ctx: Context) -> dict[str, Any]:
         "controller.lag_s": (p.get("lag_s", rig.config.controller.lag_s), why_tune),
         "controller.reference_model.kind": ("trajectory", "x_m = x_d: track the planned trajectory"),
     }
-    if "delay_lag_s" in p:
-        values["controller.delay_lag_s"] = (p["delay_lag_s"], why_tune)
+    for key in ("delay_lag_s", "delay_filter_s"):
+        if key in p:
+            values[f"controller.{key}"] = (p[key], why_tune)
     header = [
         f"The effective rig of {cmd}",
         f"commissioned {time.strftime('%Y-%m-%d %H:%M:%S')}",

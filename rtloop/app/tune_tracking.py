@@ -10,12 +10,12 @@ model; the virtual clock); the figure of merit is the mean over six log-spaced b
 RMS of x − x_d (µm), after ``settle_s``.
 
 Search: a grid over k (log-spaced, scaled with the loop rate) × s (fractions of k) (× the delay
-compensation's ``delay_lag_s`` when the rig has it on), then the lead beyond the model's delay
-(``lag_s``) at the best pair, then the stability margin: in order of merit (up to six gain pairs; the
-same pair at another lead or delay is not tried again), a candidate is kept only when
-each of (1.2k, s), (0.8k, s), (k, 1.2s), (k, 0.8s) and (1.2k, 1.2s) (and ``delay_lag_s`` ± 30 µs) runs
-without ringing — no fault, a finite output, an error within twice the candidate's and, above the band,
-within three times the candidate's (an oscillation near the loop's crossover shows there first).
+compensation's ``delay_lag_s`` × ``delay_filter_s`` when the rig has it on), then the lead beyond the
+model's delay (``lag_s``) at the best pair, then the stability margin: in order of merit (up to six gain
+pairs; the same pair at another lead or delay is not tried again), a candidate is kept only when each
+of (1.2k, s), (0.8k, s), (k, 1.2s), (k, 0.8s) and (1.2k, 1.2s) (and ``delay_lag_s`` ± 30 µs) runs without
+ringing — no fault, a finite output, an error within twice the candidate's and, above the band, within
+three times the candidate's (an oscillation near the loop's crossover shows there first).
 
 The PID baseline of ``rtloop bench paper --rig`` is chosen on the same test (:func:`tune_pid`).
 """
@@ -48,9 +48,11 @@ S_FRACTIONS = (0.03, 0.06, 0.12, 0.25)
 LAG_GRID_S = (-6e-5, -3e-5, 0.0, 3e-5)
 SMITH_S_FRACTIONS = (0.12, 0.25, 0.5)
 """s grid as fractions of k with the delay compensation (its undelayed loop takes a larger k s)."""
-DELAY_LAG_GRID_S = (-1.2e-4, -9e-5, -6e-5, -3e-5, 0.0)
+DELAY_LAG_GRID_S = (-1.2e-4, -9e-5, -6e-5)
 """With the delay compensation, its delay beyond the model's input delay and the half-period hold (s):
 searched with k and s (an identified input delay also absorbs the phase of what the model lacks)."""
+DELAY_FILTER_GRID_S = (0.0, 1.5e-4)
+"""And the low-pass of its lead (s): none, or a corner near 1 kHz, below a stiff stage's resonance."""
 DELAY_MARGIN_S = 3e-5
 """The delay compensation's delay must also hold ±30 µs off without ringing."""
 
@@ -368,7 +370,12 @@ def tune_tracking(
         grid = [{"k": k, "s": round(k * f, 6)} for k in ks for f in fr]
     shifts: list[dict[str, float]] = []
     if smith:
-        grid = [{**g, "delay_lag_s": d} for g in grid for d in DELAY_LAG_GRID_S]
+        grid = [
+            {**g, "delay_lag_s": d, "delay_filter_s": f}
+            for g in grid
+            for d in DELAY_LAG_GRID_S
+            for f in DELAY_FILTER_GRID_S
+        ]
         shifts = [{"delay_lag_s": DELAY_MARGIN_S}, {"delay_lag_s": -DELAY_MARGIN_S}]
     extra = [{"lag_s": lag} for lag in lag_grid]
     n_workers = workers or os.cpu_count() or 1
@@ -391,7 +398,7 @@ def tracking_evaluations(n_k: int, n_s: int, n_lag: int, smith: bool = False) ->
     """Runs :func:`tune_tracking` makes when the first candidate passes its margin check (``smith``: the
     delay compensation on, so the grid also spans its delay)."""
     if smith:
-        return n_k * n_s * len(DELAY_LAG_GRID_S) + n_lag - 1 + 7
+        return n_k * n_s * len(DELAY_LAG_GRID_S) * len(DELAY_FILTER_GRID_S) + n_lag - 1 + 7
     return n_k * n_s + n_lag - 1 + 5
 
 

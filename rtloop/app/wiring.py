@@ -77,6 +77,7 @@ def mrac_settings(cfg: ControllerConfig, period_s: float, u_min_v: float, u_max_
         load_compliance=None if cfg.load_compensation == "auto" else cfg.load_compensation == "compliance",
         delay_compensation=cfg.delay_compensation,
         delay_lag_s=cfg.delay_lag_s,
+        delay_filter_s=cfg.delay_filter_s,
     )
 
 

@@ -39,7 +39,8 @@ C_CAB = 15
 C_RATE_PLANNED = 16  # 1: the inverse's rate-dependent weights follow the planned (feedforward) voltage
 C_SMITH = 17  # 1: delay compensation (a Smith predictor: an addition to the paper, see rtloop.control.mrac)
 C_SP_DELAY = 18  # its delay τ_p (s): the model's input delay + half a period + delay_lag_s
-C_HEADER = 19
+C_SP_TAUF = 19  # the low-pass (s) of the error in the correction's lead
+C_HEADER = 20
 
 # controller state
 X_INIT, X_TPREV, X_XPREV, X_XDOT, X_I1, X_I2 = 0, 1, 2, 3, 4, 5
@@ -49,7 +50,8 @@ X_R0, X_R1, X_R2, X_R3 = 16, 17, 18, 19  # the last four reference samples, newe
 X_T0, X_T1, X_T2, X_T3 = 20, 21, 22, 23  # and their times
 X_EP = 24  # the error the integrators take: e, or with delay compensation the predicted error ê (µm)
 X_SP_I, X_SP_N = 25, 26  # the correction history's newest slot and its number of entries
-X_HEADER = 27
+X_SP_EF = 27  # ê through the low-pass C_SP_TAUF (µm)
+X_HEADER = 28
 # after the header: the reference model's state and its scratch (2n), then the correction history of the
 # delay compensation: its times (s), then its values (µm), a ring of equal halves (none when it is off)
 
@@ -213,12 +215,16 @@ def mrac_step(
             # delay compensation (not in the paper; see rtloop.control.mrac): x(t) answers the correction
             # applied τ_p ago, so the integrators take the error of the undelayed design model,
             # ê = e − c(t) + c_a(t − τ_p), and the applied correction leads by τ_p as x_m does:
-            # c_a = c + τ_p ċ, ċ = (k + s) ê + (1 + k s) ∫ê exactly (no differentiation)
+            # c_a = c + τ_p ċ, ċ = (k + s) ê + (1 + k s) ∫ê exactly (no differentiation; that ê through
+            # the low-pass C_SP_TAUF, which keeps the lead off the stage's resonance)
             o_sp = o_xr + 2 * n
             tau_p = cp[C_SP_DELAY]
             c = (k + s) * cs[X_I1] + (1.0 + k * s) * cs[X_I2]
             ei = e - c + past_correction(cs, o_sp, t, tau_p)
-            ca = c + tau_p * ((k + s) * ei + (1.0 + k * s) * cs[X_I1])
+            tf = cp[C_SP_TAUF]
+            a = math.exp(-dt / tf) if (tf > 0.0 and not first) else 0.0
+            cs[X_SP_EF] = a * cs[X_SP_EF] + (1.0 - a) * ei
+            ca = c + tau_p * ((k + s) * cs[X_SP_EF] + (1.0 + k * s) * cs[X_I1])
             push_correction(cs, o_sp, t, ca)
             H = H_ff - ca
         else:

@@ -37,7 +37,9 @@ Delay compensation (``delay_compensation = "smith"``; not in the paper, which ha
 x(t) answers the command of τ_p ago (τ_p: the model's input delay + half a period + ``delay_lag_s``),
 which sets the crossover of the integrating law and makes it amplify the inverse's error near it. The
 quasistatic law's correction c = (k + s)∫ê + (1 + k s)∬ê is then applied as c_a = c + τ_p ċ (it leads by
-the delay, as x_m does; ċ = (k + s) ê + (1 + k s)∫ê, no differentiation), and the integrators take the
+the delay, as x_m does; ċ = (k + s) ê + (1 + k s)∫ê, no differentiation; the ê in it through a one-pole
+low-pass of ``delay_filter_s``, 0: none, since it passes ê with a gain τ_p (k + s) ≈ 1 up to the stage's
+resonance, which a low, sharp one answers), and the integrators take the
 error a Smith predictor gives, ê = e − c(t) + c_a(t − τ_p), the error of the design model without the
 delay (a disturbance d on x gives ê = d − c whatever τ_p, and x − x_m = d − c_a(t − τ_p)). With it off the
 law is bit for bit the one above. History: the applied corrections of the last τ_p (a ring in the state,
@@ -108,6 +110,7 @@ class MracSettings:
     load_compliance: bool | None = None
     delay_compensation: Literal["none", "smith"] = "none"
     delay_lag_s: float = 0.0
+    delay_filter_s: float = 0.0
 
 
 class MracController:
@@ -144,6 +147,7 @@ class MracController:
         cp[CK.C_LOADCOMP] = 1.0 if compliance else 0.0
         cp[CK.C_SMITH] = 1.0 if smith else 0.0
         cp[CK.C_SP_DELAY] = max(0.0, model.input_delay_s + 0.5 * st.period_s + st.delay_lag_s)
+        cp[CK.C_SP_TAUF] = st.delay_filter_s
         cp[CK.C_REFKIND] = CK.REF_TRANSFER_FUNCTION if ref is not None else CK.REF_TRAJECTORY
         cp[CK.C_NREF] = n
         cp[CK.C_T] = st.period_s
