@@ -42,3 +42,17 @@ def test_bench_paper_on_a_rig_without_a_model_is_one_line() -> None:
 
     r = run_cli("bench", "paper", "--rig", str(CONFIGS / "rig-pci1716.toml"), "--json")
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "controller.model" in r.stderr
+
+
+def test_bench_paper_set_scores_the_paper_law_alone_and_refuses_elsewhere() -> None:
+    """``--set`` reaches every scored run: the default rig with its delay compensation switched off is the
+    paper's law; another bench takes no overrides (one line, exit 2)."""
+    from rtloop.bench.paper import bench_rig
+
+    off = ("controller.delay_compensation='none'", "controller.k=3000.0", "controller.s=90.0")
+    brig = bench_rig(None, off)
+    ctl = brig.load(["controller.kind='mrac'"]).config.controller
+    assert (ctl.delay_compensation, ctl.k, ctl.s) == ("none", 3000.0, 90.0)
+    assert bench_rig(None).load([]).config.controller.delay_compensation == "smith"
+    r = run_cli("bench", "plant", "--set", "controller.k=1.0", "--json")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--set" in r.stderr

@@ -68,20 +68,23 @@ class BenchRig:
     path: str
     replace: dict[str, Any] | None
     seed: int
+    overrides: tuple[str, ...] = ()
 
     def load(self, overrides: list[str], replace: dict[str, Any] | None = None) -> Any:
         from rtloop.config import load_rig
 
         sections = {**(self.replace or {}), **(replace or {})}
-        return load_rig(self.path, [f"plant.seed={self.seed}", *overrides], sections or None)
+        return load_rig(self.path, [*self.overrides, f"plant.seed={self.seed}", *overrides], sections or None)
 
 
-def bench_rig(rig_path: str | Path | None) -> BenchRig:
-    """The rig to bench (None: the embedded default); bad input unless it has a ``[plant]`` and a model."""
+def bench_rig(rig_path: str | Path | None, overrides: tuple[str, ...] = ()) -> BenchRig:
+    """The rig to bench (None: the embedded default) with ``--set`` ``overrides`` (e.g. the paper's law
+    alone: ``controller.delay_compensation='none'`` and its gains); bad input unless it has a ``[plant]``
+    and a model."""
     from rtloop.config import load_rig
 
     path = Path(rig_path) if rig_path is not None else embedded_rig()
-    rig = load_rig(path)
+    rig = load_rig(path, list(overrides))
     if "plant" not in rig.raw:
         raise BadInputError(
             str(path), "plant", "the paper bench runs on the rig's [plant]; this rig has none"
@@ -91,8 +94,8 @@ def bench_rig(rig_path: str | Path | None) -> BenchRig:
         raise BadInputError(str(path), "controller.model", "the paper bench needs the rig's model file")
     replace = None if rig.config.driver.kind == "sim" else {"driver": {"kind": "sim"}}
     if replace is not None:  # the twin: the same rig on its own [plant]
-        load_rig(path, [], replace)
-    return BenchRig(str(path), replace, rig.config.plant.seed + SEED_OFFSET)
+        load_rig(path, list(overrides), replace)
+    return BenchRig(str(path), replace, rig.config.plant.seed + SEED_OFFSET, tuple(overrides))
 
 
 def _errors(pred: np.ndarray, meas: np.ndarray) -> dict[str, float]:
@@ -203,7 +206,7 @@ def pid_baseline(brig: BenchRig, quick: bool, executor: Executor) -> dict[str, A
     ki = (0.2, 0.5) if quick else None
     res = tune_pid(
         brig.path,
-        [f"plant.seed={brig.seed - SEED_OFFSET}"],
+        [*brig.overrides, f"plant.seed={brig.seed - SEED_OFFSET}"],
         brig.replace,
         executor=executor,
         kp_grid=kp,
@@ -272,14 +275,17 @@ def signals(brig: BenchRig) -> dict[str, Any]:
 
 
 def run(
-    quick: bool = False, executor: str | ExecutorSpec | None = None, rig: str | Path | None = None
+    quick: bool = False,
+    executor: str | ExecutorSpec | None = None,
+    rig: str | Path | None = None,
+    overrides: tuple[str, ...] = (),
 ) -> dict[str, Any]:
     """Every figure of the paper bench on ``rig`` (None: the default rig); ``quick``: 5 and 100 Hz and
     two frequencies between, for a smoke test. The cases run on ``executor``
     (:mod:`rtloop.app.executors`; default processes on this machine, one per core), each a module-level
     call that carries its own case and seed; the controller-step timing runs here: it measures this
     machine."""
-    brig = bench_rig(rig)
+    brig = bench_rig(rig, overrides)
     freqs = (5.0, 100.0) if quick else FREQS_HZ
     between = QUICK_BETWEEN_HZ if quick else BETWEEN_HZ
     all_f = sorted(set(freqs) | set(between))
@@ -332,8 +338,11 @@ def run(
             for f in all_f
         ],
     }
+    ctl = brig.load([]).config.controller
     return {
         "rig": brig.path,
+        "overrides": list(brig.overrides),
+        "law": {"k": ctl.k, "s": ctl.s, "delay_compensation": ctl.delay_compensation},
         "twin": brig.replace is not None,
         "signals": signals(brig),
         "controller_step_us": controller_step_us(brig, 5_000 if quick else 50_000),
@@ -370,7 +379,16 @@ def format_text(r: dict[str, Any]) -> str:
     c = r["controller_step_us"]
     sig = r["signals"]
     lines = [
-        "paper bench on " + ("the twin of " if r["twin"] else "the simulated rig ") + r["rig"],
+        "paper bench on "
+        + ("the twin of " if r["twin"] else "the simulated rig ")
+        + r["rig"]
+        + "".join(f" --set {o}" for o in r["overrides"]),
+        f"  MRAC k = {r['law']['k']:g}, s = {r['law']['s']:g}, delay compensation "
+        + (
+            "off (the paper's law)"
+            if r["law"]["delay_compensation"] == "none"
+            else r["law"]["delay_compensation"]
+        ),
         f"  identify: {sig['identify']['model']} fitted on "
         + (
             ", ".join(sig["identify"]["excitation"])

@@ -6,7 +6,7 @@ import argparse
 import importlib
 from typing import Any
 
-from rtloop.cli.common import EXECUTOR_HELP, add_json, emit
+from rtloop.cli.common import EXECUTOR_HELP, add_json, add_set, emit
 from rtloop.errors import EXIT_OK, BadInputError
 
 SUBJECTS: dict[str, str] = {
@@ -42,6 +42,7 @@ def add(sub: Any) -> None:
         metavar="RIG.toml",
         help="paper: the rig to score (any rig with a [plant] and a model; default the embedded default rig)",
     )
+    add_set(p)
     add_json(p)
     p.set_defaults(handler=handle)
 
@@ -50,6 +51,9 @@ def handle(args: argparse.Namespace) -> int:
     mod = importlib.import_module(SUBJECTS[args.subject])
     if args.rig is not None and args.subject != "paper":
         raise BadInputError("--rig", args.rig, "only the paper bench takes a rig")
+    if args.overrides and args.subject != "paper":
+        raise BadInputError("--set", args.overrides[0], "only the paper bench takes rig overrides")
+    sets = tuple(args.overrides)
     if args.executor is not None:
         from rtloop.app.executors import parse_executor
 
@@ -58,7 +62,7 @@ def handle(args: argparse.Namespace) -> int:
             raise BadInputError(
                 "--executor", args.executor, "only bench paper fans out (the others time this machine)"
             )
-        result = mod.run(quick=args.quick, executor=spec, rig=args.rig)
+        result = mod.run(quick=args.quick, executor=spec, rig=args.rig, overrides=sets)
     elif args.case is not None:
         if args.subject != "loop":
             raise BadInputError("--case", args.case, "only `rtloop bench loop` has cases")
@@ -66,7 +70,7 @@ def handle(args: argparse.Namespace) -> int:
             raise BadInputError("--rounds", str(args.rounds), "expected at least 1")
         result = mod.run(quick=args.quick, case=args.case, rounds=args.rounds)
     elif args.subject == "paper":
-        result = mod.run(quick=args.quick, rig=args.rig)
+        result = mod.run(quick=args.quick, rig=args.rig, overrides=sets)
     else:
         result = mod.run(quick=args.quick)
     emit(args, result, mod.format_text(result))
