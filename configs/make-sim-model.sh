@@ -12,7 +12,11 @@
 # (pi, rdpi, crpi: 32 operators, 8 dead zones, 8 hidden units, the input delay searched up to 1 ms); the
 # member the MRAC runs chosen by tracking on the tune sweep (pi: 0.107 µm against rdpi 0.43, crpi 0.46).
 # The same run chose the gains written into sim.toml (`rtloop tune configs/sim.toml --criterion tracking`
-# repeats that search alone). Run from the repository root; 1–3 minutes on 2 cores.
+# repeats that search alone). With the delay compensation (2026-12-16) the gains, delay_lag_s and
+# delay_filter_s in sim.toml are that `rtloop tune` line's on the shipped model: this script's commissioning
+# now identifies a model a little off the shipped one (thresholds and breakpoints within 0.4 V), which was
+# kept; its own search (before delay_filter_s existed) picked the same k = 4000, s = 480, delay_lag_s =
+# -9e-5. Run from the repository root; 1–4 minutes on 2 cores.
 set -euo pipefail
 out=${1:-configs/sim-model.json}
 tmp=$(mktemp -d)
