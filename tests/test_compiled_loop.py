@@ -50,7 +50,16 @@ def _same_run(runs: dict[str, tuple[dict[str, Any], int, Any]]) -> None:
         np.testing.assert_array_equal(rp.columns[col], rc.columns[col], err_msg=col)
 
 
-@pytest.mark.parametrize("extra", [[], ["controller.kind='pid'"], ["reference.kind='triangle'"]])
+@pytest.mark.parametrize(
+    "extra",
+    [
+        [],
+        ["controller.kind='pid'"],
+        ["reference.kind='triangle'"],
+        ["controller.delay_filter_s=1.5e-4"],  # the default rig's delay compensation, its lead filtered
+        ["controller.delay_compensation='none'"],  # the paper's law alone
+    ],
+)
 def test_same_run_on_both_paths(tmp_path: Path, extra: list[str]) -> None:
     runs = _both(tmp_path, extra)
     _same_run(runs)
