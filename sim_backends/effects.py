@@ -64,6 +64,9 @@ class FitParam:
     families: tuple[str, ...] | None = None
     """The hysteresis families (``[plant.hysteresis] kind``) whose fits vary it (None: all); a fit of
     another family holds it at the configured value, because that family's state cannot tell it apart."""
+    polish_only: bool = False
+    """Held at the configured value while the others are searched, then refined with them by the local
+    polish only: a parameter that matters to the last few per cent but would triple a grid (creep's τ_max)."""
 
     def for_drive(self, lo_v: float, hi_v: float) -> FitParam:
         """This parameter with a drive-relative voltage bounded to the recorded stack voltage's range
@@ -260,9 +263,11 @@ EFFECTS: dict[str, Effect] = {
             (
                 # γ is the effect's size: the reading is close to linear in it, so it is searched on a linear
                 # scale (on a log scale its minimum is a notch a coarse grid steps over); τ_max is held at
-                # the configured value (modes beyond the record act alike)
+                # the configured value while they are searched, then polished with them: a slowest mode of
+                # 20 s instead of 100 s bends a 20 s record's tail, which a drift would otherwise take
                 FitParam("gamma_per_decade", 0.0, 0.1),
                 FitParam("tau_min_s", 1e-3, 1.0, log=True),
+                FitParam("tau_max_s", 5.0, 1.0e4, log=True, polish_only=True),
             ),
             _creep,
             "slow logarithmic-like growth after a change of voltage",

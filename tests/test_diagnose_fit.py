@@ -20,10 +20,11 @@ from sim_backends.synthetic import synthesize
 
 DURATION_S = 4.0
 
-TRUTHS: dict[str, dict[str, float]] = {  # inside each sampler's range; τ_max and τ at the rig's values
+TRUTHS: dict[str, dict[str, float]] = {  # inside each sampler's range; τ at the rig's value
     "rate_dependence": {"half_width_um_per_kv_s": 0.15, "threshold_v": 5.0, "rate_tau_s": 3e-3},
     "load_coupling": {"gain_change_per_kn": -0.2, "compliance_um_per_kn": 5.0, "threshold_n": 8.0},
-    "creep": {"gamma_per_decade": 0.02, "tau_min_s": 0.02},
+    # τ_max 30 s, not the rig's 100 s: the polish must move it from the configured value
+    "creep": {"gamma_per_decade": 0.02, "tau_min_s": 0.02, "tau_max_s": 30.0},
     "amplifier_lowpass": {"bandwidth_hz": 800.0, "damping_ratio": 0.7},
     "amplifier_slew": {"current_max_a": 0.05},
     "sensor_delay": {"delay_s": 5e-4},

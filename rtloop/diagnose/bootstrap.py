@@ -79,13 +79,15 @@ def resamples(n_chunks: int, n_boot: int = N_BOOT, seed: int = SEED) -> IntArray
     return out
 
 
-def _creep_at(pair: tuple[FitParam, FitParam, float, int], ug: FloatArray, ut: FloatArray) -> FloatArray:
-    """The creep 1 s after a step (%) at unit coordinates ``ug`` of γ and ``ut`` of τ_min (``pair``: their
-    fit parameters, τ_max and the number of modes)."""
-    fg, ft, tau_max, n = pair
-    g = np.array([fg.from_unit(float(a)) for a in np.clip(ug, 0.0, 1.0)])
-    tm = np.array([ft.from_unit(float(a)) for a in np.clip(ut, 0.0, 1.0)])
-    return creep_after_pct(g, tm, tau_max, n)
+def _creep_at(params: tuple[FitParam, FitParam, FitParam, int], u: FloatArray) -> FloatArray:
+    """The creep 1 s after a step (%) at unit coordinates ``u`` (rows: points; columns: γ, τ_min, τ_max;
+    ``params``: their fit parameters and the number of modes)."""
+    *fits, n = params
+    v = [
+        np.array([f.from_unit(float(a)) for a in np.clip(col, 0.0, 1.0)])
+        for f, col in zip(fits, u.T, strict=True)
+    ]
+    return creep_after_pct(v[0], v[1], v[2], n)
 
 
 def _trimmed(per_block: FloatArray) -> FloatArray:
@@ -267,20 +269,17 @@ def parameter_intervals(twin: Twin, effects: Sequence[str], data: Dataset, weigh
             lo, hi = box["current_max_a"]
             out.derived[name] = {"slew_v_per_s": (lo / c_f, hi / c_f)}
         if name == "creep":
-            cr = cfg.creep
-            jg, jt = (
+            js = [
                 next(j for j, (n, f) in enumerate(slots) if n == name and f.name == k)
-                for k in ("gamma_per_decade", "tau_min_s")
-            )
-            kg, kt = n_lin + jg, n_lin + jt
-            pair = (slots[jg][1], slots[jt][1], cr.tau_max_s, cr.n_modes)
-            own = float(_creep_at(pair, np.array([v0[jg]]), np.array([v0[jt]]))[0])
-            samples = _creep_at(pair, v0[jg] + deltas[:, kg], v0[jt] + deltas[:, kt])
-            lo, hi = _percentiles(
-                samples, own, _creep_at(pair, v0[jg] + spread[:, kg], v0[jt] + spread[:, kt])
-            )
-            sg, st = np.array([-1.0, -1.0, 1.0, 1.0]), np.array([-1.0, 1.0, -1.0, 1.0])
-            corners = _creep_at(pair, v0[jg] + sg * margin[kg], v0[jt] + st * margin[kt])
+                for k in ("gamma_per_decade", "tau_min_s", "tau_max_s")
+            ]
+            ks = [n_lin + j for j in js]
+            at = (slots[js[0]][1], slots[js[1]][1], slots[js[2]][1], cfg.creep.n_modes)
+            own = float(_creep_at(at, v0[js][None, :])[0])
+            samples = _creep_at(at, v0[js] + deltas[:, ks])
+            lo, hi = _percentiles(samples, own, _creep_at(at, v0[js] + spread[:, ks]))
+            signs = np.array(np.meshgrid(*[[-1.0, 1.0]] * 3, indexing="ij")).reshape(3, -1).T
+            corners = _creep_at(at, v0[js] + signs * margin[ks])
             m = float(np.max(np.abs(corners - own)))
             out.derived[name] = {"creep_1s_pct": (lo - m, hi + m)}
         if name == "initial_state":

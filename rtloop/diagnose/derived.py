@@ -4,8 +4,6 @@ the remanence an initial state leaves at rest."""
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numpy.typing import NDArray
 
@@ -20,18 +18,19 @@ CREEP_AFTER_S = 1.0
 def creep_after_pct(
     gamma: FloatArray | float,
     tau_min_s: FloatArray | float,
-    tau_max_s: float,
+    tau_max_s: FloatArray | float,
     n: int,
     t_s: float = CREEP_AFTER_S,
 ) -> FloatArray:
     """How much a step's free strain has crept ``t_s`` after it (%): 100·a·Σ(1 − e^(−t/τ_i)) with the
-    modes of ``[plant.creep]`` (τ_i log-spaced, a = γ·log₁₀(τ_max/τ_min)/(n − 1)); vectorised over γ and
-    τ_min."""
+    modes of ``[plant.creep]`` (τ_i log-spaced, a = γ·log₁₀(τ_max/τ_min)/(n − 1)); vectorised over γ,
+    τ_min and τ_max."""
     g = np.atleast_1d(np.asarray(gamma, dtype=float))
     tmin = np.atleast_1d(np.asarray(tau_min_s, dtype=float))
+    tmax = np.atleast_1d(np.asarray(tau_max_s, dtype=float))
     k = np.arange(n) / (n - 1)
-    taus = np.exp(np.log(tmin)[:, None] + k[None, :] * (math.log(tau_max_s) - np.log(tmin))[:, None])
-    a = g * np.log10(tau_max_s / tmin) / (n - 1)
+    taus = np.exp(np.log(tmin)[:, None] + k[None, :] * (np.log(tmax) - np.log(tmin))[:, None])
+    a = g * np.log10(tmax / tmin) / (n - 1)
     return np.asarray(100.0 * a * np.sum(1.0 - np.exp(-t_s / taus), axis=1), dtype=float)
 
 

@@ -430,9 +430,10 @@ def linear_effects_of(names: Sequence[str]) -> list[str]:
 
 def fit_effect(name: str, base: Twin, data: Dataset, refit: Sequence[str] = ()) -> CandidateFit:
     """Effect ``name`` added to ``base`` (its own parameters re-solved each time), fitted on the fitting
-    part: its nonlinear parameters searched, the linear one solved. ``refit``: effects already in ``base``
-    (chosen before) refitted jointly with it: the candidate is searched with theirs held, then all of
-    them are polished together and every linear parameter is solved.
+    part: its nonlinear parameters searched (a ``polish_only`` one held meanwhile), the linear one solved.
+    ``refit``: effects already in ``base`` (chosen before) refitted jointly with it: the candidate is
+    searched with theirs held, then all of them are polished together and every linear parameter is
+    solved.
 
     A Bouc–Wen twin's loop shape is converged after the search; when that moves β or γ by
     ``SHAPE_MOVED`` of β or more (a calibration that bent the loop to absorb the effect) and the candidate
@@ -441,7 +442,9 @@ def fit_effect(name: str, base: Twin, data: Dataset, refit: Sequence[str] = ()) 
     takes less than ``POLISH_GAIN`` of the base's search-row error above the noise is scored as searched,
     unpolished: a polish refines a minimum, it does not find one that explains much more."""
     e = EFFECTS[name]
-    own: list[Slot] = [(name, f) for f in fit_params(e, base.config, data)]
+    own_all: list[Slot] = [(name, f) for f in fit_params(e, base.config, data)]
+    own = [s for s in own_all if not s[1].polish_only]
+    extra = [s for s in own_all if s[1].polish_only]
     held: list[Slot] = [(n, f) for n in refit for f in fit_params(EFFECTS[n], base.config, data)]
     linear = linear_effects_of([*refit, name])
     bouc_wen = is_bouc_wen(base.config)
@@ -462,9 +465,9 @@ def fit_effect(name: str, base: Twin, data: Dataset, refit: Sequence[str] = ()) 
     own_fun = residual(own, base.config)
     best = search_unit(own_fun, [f for _, f in own], gate=gate)
     promising = _sse_of(own_fun)(best, True) <= gate
-    slots = own + held
-    x = np.r_[best, unit_coordinates(base.config, held)]
-    if held and promising:
+    slots = own + extra + held
+    x = np.r_[best, unit_coordinates(base.config, extra + held)]
+    if (held or extra) and promising:
         fun = residual(slots, base.config)
         x = _polish(fun, _sse_of(fun), x)
     cfg = configured(base.config, slots, x)
@@ -485,7 +488,7 @@ def fit_effect(name: str, base: Twin, data: Dataset, refit: Sequence[str] = ()) 
     section = getattr(tw.config, name)
     params = {f.name: float(getattr(section, f.name)) for f in e.fit}
     return CandidateFit(
-        name, tw, params, len(own) + len(linear_effects_of([name])), sol.sse, derived=derived_of(name, tw)
+        name, tw, params, len(own_all) + len(linear_effects_of([name])), sol.sse, derived=derived_of(name, tw)
     )
 
 

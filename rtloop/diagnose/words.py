@@ -17,6 +17,7 @@ PHRASES: dict[tuple[str, str], str] = {
     ("load_coupling", "threshold_n"): "load threshold",
     ("creep", "gamma_per_decade"): "creep per decade",
     ("creep", "tau_min_s"): "shortest time constant",
+    ("creep", "tau_max_s"): "longest time constant",
     ("amplifier_lowpass", "bandwidth_hz"): "amplifier bandwidth",
     ("amplifier_lowpass", "damping_ratio"): "damping ratio",
     ("amplifier_slew", "slew_v_per_s"): "amplifier slew rate",
