@@ -122,3 +122,26 @@ def test_a_clean_recording_leaves_nothing_unexplained() -> None:
     campaign's table must not show a clean rig as 100 % unexplained)."""
     out = _case("none", 0, ["sensor_delay", "thermal_drift"])
     assert out["verdict"] == [] and out["unexplained_pct"] == 0.0
+
+
+def test_the_visible_part_of_a_disturbance_is_what_calibration_leaves() -> None:
+    """A gain error of the reading is taken up whole by the calibrated twin's weights, pickup not at all:
+    the self-test scores a reported band against what is left (:func:`visible_disturbance`)."""
+    from rtloop.diagnose.fit import calibrate, make_dataset, score
+    from rtloop.diagnose.selftest import make_case, selftest_twin, visible_disturbance
+
+    _, traces = make_case("none", 0, 4.0)
+    tr = traces[0]
+    twin = selftest_twin()
+    held = split_trace(tr).held
+    t = tr.t_s
+    for d, kept in (
+        (0.01 * (tr.x_um - tr.x_um.mean()), (0.0, 0.02)),
+        (0.02 * np.sin(2 * np.pi * 50 * t), (0.9, 1.1)),
+    ):
+        disturbed = [Trace(t, tr.u_v, tr.x_um + d, tr.f_n, tr.source)]
+        data = make_dataset(disturbed, twin.config.internal_step_s, "spline")
+        cal, _ = calibrate(twin, data)
+        seen = visible_disturbance(disturbed, d, twin, score(cal, data).residuals, "spline")[0]
+        share = float(np.sum(seen[held] ** 2) / np.sum(d[held] ** 2))
+        assert kept[0] <= share <= kept[1]

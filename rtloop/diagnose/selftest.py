@@ -28,7 +28,8 @@ Scores: top-1 accuracy over the single cases (the first effect named is the with
 cases: none named), the median held-out shrink of the gap over single cases with an effect, the
 false-positive rate (effect-free cases with an effect named); pairs named as a set (exactly the two);
 ``initial_state`` named; outside cases right (no effect named, and the band reported as unexplained holds
-at least ``BAND_HOLDS`` of the disturbance's held-out energy), and whether their coherence with the drive
+at least ``BAND_HOLDS`` of the held-out energy of what the disturbance leaves in the calibrated twin's
+residual, :func:`visible_disturbance`), and whether their coherence with the drive
 was told right; the coverage of the parameter intervals (:mod:`rtloop.diagnose.bootstrap`): how often an
 interval of a correctly named effect holds the true value, over the quantities the data can identify
 (:data:`COMPARED`); and the confusion tables.
@@ -51,6 +52,7 @@ import numpy as np
 from rtloop import signals
 from rtloop.config import embedded_rig
 from rtloop.diagnose import CASE_KINDS
+from rtloop.diagnose.replay import Hold
 from rtloop.diagnose.twin import Twin, quiet
 from rtloop.signals import Piecewise, Waveform
 from rtloop.telemetry.tables import Trace
@@ -259,6 +261,21 @@ def coverage(res: dict[str, Any], case: Case) -> list[dict[str, Any]]:
     return out
 
 
+def visible_disturbance(
+    traces: list[Trace], disturbance: np.ndarray, twin: Twin, residuals: Sequence[np.ndarray], hold: Hold
+) -> list[np.ndarray]:
+    """What a disturbance (µm) leaves in the calibrated twin's residual ``residuals``: they less the
+    residuals of the same twin calibrated on the recording without it. Calibration takes up part of it
+    (a cubic of the reading: its drive-frequency part, by the gain and the loop shape), so the band a
+    diagnosis can report is the band of what is left, not of the disturbance as added."""
+    from rtloop.diagnose.fit import calibrate, make_dataset, score
+
+    clean = [Trace(tr.t_s, tr.u_v, tr.x_um - disturbance, tr.f_n, tr.source) for tr in traces]
+    data = make_dataset(clean, twin.config.internal_step_s, hold)
+    cal, _ = calibrate(twin, data)
+    return [r - r0 for r, r0 in zip(residuals, score(cal, data).residuals, strict=True)]
+
+
 def run_case(args: tuple[str, int, float, Sequence[str] | None]) -> dict[str, Any]:
     """Generate and diagnose one case (in a worker process)."""
     import time
@@ -310,12 +327,15 @@ def run_case(args: tuple[str, int, float, Sequence[str] | None]) -> dict[str, An
         from rtloop.diagnose.outside import COHERENT
 
         band = v.get("unexplained_band_hz")
-        held = 0.0
+        held = raw = 0.0
         if band is not None:
+            seen = visible_disturbance(traces, case.disturbance, twin, d.calibrated.residuals, d.data.hold)
+            held = spectrum(seen, traces, d.data.splits, 0.0).share_in(band[0], band[1], excess=False)
             spec = spectrum([case.disturbance], traces, d.data.splits, 0.0)
-            held = spec.share_in(band[0], band[1], excess=False)
+            raw = spec.share_in(band[0], band[1], excess=False)
         kind = truth[len(OUTSIDE) :]
         out["band_holds"] = held
+        out["band_holds_raw"] = raw
         out["right"] = not named and held >= BAND_HOLDS
         out["coherent_right"] = band is not None and bool(v.get("unexplained_coherent")) == COHERENT[kind]
     return out
