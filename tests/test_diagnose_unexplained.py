@@ -145,3 +145,16 @@ def test_the_visible_part_of_a_disturbance_is_what_calibration_leaves() -> None:
         seen = visible_disturbance(disturbed, d, twin, score(cal, data).residuals, "spline")[0]
         share = float(np.sum(seen[held] ** 2) / np.sum(d[held] ** 2))
         assert kept[0] <= share <= kept[1]
+
+
+def test_a_remanence_is_read_through_the_cases_creep() -> None:
+    """The true remanence of an initial state with creep is the memory's displacement at rest with creep's
+    modes settled on it: larger by their sum n·a = n·γ·log₁₀(τ_max/τ_min)/(n − 1)."""
+    from rtloop.diagnose.selftest import true_quantities
+
+    ini = {"first_turn_v": 100.0, "last_turn_v": 20.0}
+    creep = {"gamma_per_decade": 0.02, "tau_min_s": 0.02, "tau_max_s": 50.0, "n_modes": 5}
+    alone = true_quantities("initial_state", ini)["remanence_um"]
+    both = true_quantities("initial_state", ini, {"initial_state": ini, "creep": creep})["remanence_um"]
+    assert alone != 0.0
+    assert both / alone == pytest.approx(1.0 + 5 * 0.02 * np.log10(50.0 / 0.02) / 4, rel=1e-3)

@@ -213,8 +213,12 @@ initial state (Bouc–Wen remembers one number, whatever path left it), the cree
 effect: its fitted parameters."""
 
 
-def true_quantities(name: str, params: dict[str, float]) -> dict[str, float]:
-    """The true values of what :data:`COMPARED` scores for effect ``name``."""
+def true_quantities(
+    name: str, params: dict[str, float], others: dict[str, dict[str, float]] | None = None
+) -> dict[str, float]:
+    """The true values of what :data:`COMPARED` scores for effect ``name``; ``others``: the case's other
+    effects (a remanence is read through them: creep's settled modes add γ·log₁₀(τ_max/τ_min)·n/(n − 1)
+    of it)."""
     if name == "amplifier_slew":
         return {"slew_v_per_s": params["current_max_a"] / (params["capacitance_uf"] * 1e-6)}
     if name == "creep":
@@ -228,6 +232,8 @@ def true_quantities(name: str, params: dict[str, float]) -> dict[str, float]:
         from sim_backends.plant import Plant
 
         cfg = quiet(selftest_twin_config())
+        for other, p in (others or {}).items():
+            cfg = with_effect(cfg, other, p) if other != name and other in EFFECTS else cfg
         t, u = np.array([0.0, cfg.internal_step_s]), np.zeros(2)
         on = Plant(with_effect(cfg, name, params), DEFAULT_RIG.parent).simulate(t, u)["x_um"][0]
         off = Plant(cfg, DEFAULT_RIG.parent).simulate(t, u)["x_um"][0]
@@ -244,7 +250,7 @@ def coverage(res: dict[str, Any], case: Case) -> list[dict[str, Any]]:
         st = steps.get(name)
         if st is None:
             continue
-        truth = true_quantities(name, case.params[name])
+        truth = true_quantities(name, case.params[name], case.params)
         for q in COMPARED.get(name, tuple(st["intervals"])):
             iv = st["derived_intervals"].get(q) if q in COMPARED.get(name, ()) else st["intervals"].get(q)
             if iv is None or q not in truth:
