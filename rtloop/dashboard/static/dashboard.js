@@ -80,7 +80,9 @@ function buildFields(settings, rules, controllers) {
     }
     input.id = "f_" + key.replace(".", "__");
     input.dataset.key = key;
-    input.addEventListener("input", () => div.classList.add("changed"));
+    // an edit in progress is not overwritten by the live values: typed ("input"), or emptied or picked
+    // without typing ("change": a cleared field lost its focus before the new value was typed)
+    for (const ev of ["input", "change"]) input.addEventListener(ev, () => div.classList.add("changed"));
     label.htmlFor = input.id;
     const rule = document.createElement("div");
     rule.className = "rule"; rule.textContent = rules[key] || ""; label.title = rules[key] || "";
