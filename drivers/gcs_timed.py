@@ -131,6 +131,7 @@ class GcsTimedPlayback:
                 "record_table_rate": rtr,
                 "max_wave_points": max_wave,
                 "record_points_per_table": per_table,
+                "load_record_table": 3 if load_table else 0,  # the table play_timed records f_n in (0: none)
                 "load_cell": (
                     f"analog input {self.s.ai_f_channel}, record table 3"
                     if load_table
@@ -169,7 +170,7 @@ class GcsTimedPlayback:
         wtr, rtr = int(info["wave_table_rate"]), int(info["record_table_rate"])
         axb = self._axis
         ai_f = self.s.ai_f_channel
-        load_table = ai_f is not None and str(info.get("load_cell", "")).endswith("record table 3")
+        load_table = ai_f is not None and int(info.get("load_record_table", 0)) == 3
         drc = b"DRC 1 %s %d 2 %s %d" % (axb, REC_OPENLOOP_CONTROL, axb, REC_REAL_POSITION)
         if load_table and ai_f is not None:
             drc += b" 3 %d %d" % (ai_f, REC_ANALOG_INPUT)
