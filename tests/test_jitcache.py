@@ -64,3 +64,58 @@ def test_the_folder_is_under_the_users_setting_or_the_cache_home(tmp_path: Path)
     env.update(NUMBA_CACHE_DIR=mine, RTLOOP_JITCACHE_DIR=mine)
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.split() == [mine, mine]
+
+
+KERNELS = """
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def ramp(n):
+    out = np.empty(n)  # allocates: runs on the NRT, which a lean load must still start
+    for i in range(n):
+        out[i] = 0.5 * i
+    return out
+"""
+
+AFTER_LOAD = """
+import sys
+import numpy as np
+from numba import njit, typed, types
+from rtloop.app.run import lean_cache_loads
+
+lean_cache_loads()
+import kern
+assert kern.ramp(4).tolist() == [0.0, 0.5, 1.0, 1.5]
+assert kern.ramp.stats.cache_hits, "not loaded from the cache"
+assert "numba.np.polynomial.polynomial_core" not in sys.modules, "the load refreshed in full"
+
+
+@njit
+def fresh(a, b):  # compiled after the lean load: needs linalg and typed containers
+    d = typed.Dict.empty(types.int64, types.float64)
+    d[1] = np.linalg.solve(a, b)[0]
+    return d[1]
+
+
+assert abs(fresh(np.array([[2.0, 0.0], [0.0, 4.0]]), np.array([1.0, 1.0])) - 0.5) < 1e-12
+print("ok")
+"""
+
+
+def test_a_lean_cache_load_runs_the_kernel_and_a_later_compile_still_works(tmp_path: Path) -> None:
+    """:func:`rtloop.app.run.lean_cache_loads` skips numba's full refresh on a cache load: the loaded
+    kernel (which allocates) gives the right numbers, and a kernel compiled afterwards, using what the
+    skipped refresh would have loaded (linalg, typed dicts), compiles and runs."""
+    (tmp_path / "kern.py").write_text(KERNELS)
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"), PYTHONPATH=str(tmp_path))
+    first = subprocess.run(  # rtloop is imported first: it picks the cache folder
+        [sys.executable, "-c", "import rtloop, kern; kern.ramp(3)"], env=env, capture_output=True, text=True
+    )
+    assert first.returncode == 0, first.stderr
+    second = subprocess.run(
+        [sys.executable, "-c", AFTER_LOAD], env=env, capture_output=True, text=True, cwd=tmp_path
+    )
+    assert second.returncode == 0, second.stderr
+    assert second.stdout.strip() == "ok"

@@ -103,6 +103,35 @@ def skip_numba_blas_probe() -> None:
         linalg.ensure_blas = real
 
 
+def lean_cache_loads() -> None:
+    """numba refreshes its target context before every cache load (``Cache.load_overload``): the first
+    refresh imports numba's whole library of implementations (arrays, linalg, random, typed containers,
+    …) and installs 2 000 registries, 0.15-0.35 s of a warm start, for lowering that a kernel loaded from
+    the cache never does. Make a load initialise only what loaded code runs on (the NRT, which is what
+    the refresh starts with); a load that misses falls through to a compile, and numba's compiler
+    refreshes in full before it compiles (``CompilerBase.__init__``), as its lowering does on a first
+    lookup. Loads run under numba's global compiler lock, so the shadowed ``refresh`` is never seen by a
+    compile in another thread. Does nothing on a numba without these internals, or when applied before."""
+    try:
+        from numba.core import caching
+        from numba.core.runtime import rtsys
+    except ImportError:
+        return
+    real = getattr(caching.Cache, "load_overload", None)
+    if real is None or getattr(real, "_rtloop_lean", False) or not hasattr(rtsys, "initialize"):
+        return
+
+    def load_overload(self: Any, sig: Any, target_context: Any) -> Any:
+        target_context.refresh = lambda: rtsys.initialize(target_context)
+        try:
+            return real(self, sig, target_context)
+        finally:
+            del target_context.refresh
+
+    load_overload._rtloop_lean = True  # type: ignore[attr-defined]
+    caching.Cache.load_overload = load_overload
+
+
 def kernels_cached() -> bool:
     """True when numba's cache holds the kernels of a run (their index files exist): a warm start."""
     from rtloop.control.kernels import mrac_step
@@ -224,6 +253,7 @@ def run_rig(
     live = control is not None and control.kind != "off"
     with contextlib.nullcontext() if quiet else stop_on_signals(early):
         skip_numba_blas_probe()
+        lean_cache_loads()
         from rtloop.runtime.daemon import Daemon  # after the rig file is known good: numba
         from rtloop.runtime.loop import StopRequest
 
