@@ -134,6 +134,25 @@ def test_identification_keeps_the_model_invertible() -> None:
         assert np.all(np.cumsum(res.model.h1.weights(rate)) > 0)
 
 
+def test_a_minimum_slope_fraction_bounds_every_branch_slope_and_so_the_inverse_gain() -> None:
+    """``min_slope_fraction``: every cumulative weight W_i (a branch's slope after passing threshold i) is
+    at least that fraction of the record's mean slope, where the default only keeps it positive; on data
+    that moves the upper operators little and noisily, the default lets some W_i sink toward zero (a
+    plateau the inverse crosses with a jump in u), the bound does not, and the fit barely changes."""
+    t, u = _multi_freq()
+    rng = np.random.default_rng(3)
+    x = 0.9 * (u - 50) + 0.002 * (u - 50) ** 2 + rng.normal(0, 0.5, t.size)
+    mean_slope = float(np.ptp(x) / np.ptp(u))
+    opts = {"kind": "pi", "n_operators": 24, "deadzones": 0}
+    loose = identify([_trace(t, u, x)], None, FitOptions(**opts))
+    bound = identify([_trace(t, u, x)], None, FitOptions(**opts, min_slope_fraction=0.75))
+    w_loose, w_bound = np.cumsum(loose.model.h1.b), np.cumsum(bound.model.h1.b)
+    assert np.min(w_bound) >= 0.75 * mean_slope * (1 - 1e-9)
+    assert np.min(w_loose) < 0.75 * mean_slope  # the bound is active on this record
+    assert bound.metrics["rmse_um"] < 1.05 * loose.metrics["rmse_um"]
+    bound.model.check_invertible()
+
+
 # ------------------------------------------------------------------------------------------ real data
 def test_real_data_fitted_then_scored_on_a_later_window() -> None:
     """Target of issue 2: fit on steady loops 4–7 s, score on 7–10 s it never saw: NRMSE ≤ 0.18 %

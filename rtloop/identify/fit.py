@@ -74,6 +74,11 @@ class FitOptions:
     max_network_rows: int = 8_000
     initial_state: Literal["off", "auto"] = "off"  # auto: each recording's memory searched
     initial_turns_v: Sequence[tuple[float, float] | None] | None = None  # per recording; None: virgin
+    # the lower bound of the cumulative weights W_i (each branch's slope after a reversal, µm/V) as a
+    # fraction of the record's mean slope ptp(x)/ptp(u): 1e-4 only keeps the inverse (27)–(29) defined;
+    # a larger one (commissioning: 0.25) keeps it well conditioned where the record hardly moves an
+    # operator (no plateau whose inverse jumps volts for a nanometre). Not in the paper.
+    min_slope_fraction: float = 1e-4
 
 
 @dataclass
@@ -181,9 +186,10 @@ class _Problem:
         self.u = np.concatenate([d.u for d in designs])
         self.f = np.concatenate([d.f for d in designs])
 
-    def min_slope(self) -> float:
-        """The lower bound on the cumulative weights: the smallest slope (µm/V) the inverse divides by."""
-        return 1e-4 * (float(np.ptp(self.x)) or 1.0) / (float(np.ptp(self.u)) or 1.0)
+    def min_slope(self, fraction: float = 1e-4) -> float:
+        """The lower bound on the cumulative weights: the smallest slope (µm/V) the inverse divides by,
+        ``fraction`` of the record's mean slope (see ``FitOptions.min_slope_fraction``)."""
+        return fraction * (float(np.ptp(self.x)) or 1.0) / (float(np.ptp(self.u)) or 1.0)
 
     def linear(self, eps: float, target: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Stage 2: bounded least squares (12) with S = identity, fitting ``target`` (µm)."""
@@ -377,7 +383,7 @@ def search_delay(
         o = FitOptions(**{**opts.__dict__, "input_delay_s": max(delay, 0.0), "deadzones": 0, "hidden": 0})
         designs, r1, _, r2, _, ud, fd = _prepare(traces, window, o, kind)
         prob = _Problem(designs, kind, r1, r2, ud, fd)
-        th1, th2 = prob.linear(prob.min_slope(), prob.x)
+        th1, th2 = prob.linear(prob.min_slope(opts.min_slope_fraction), prob.x)
         if step is not None:
             step("input delay")
         return float(np.mean((prob.predict(th1, DeadZoneOutput.identity(), th2) - prob.x) ** 2))
@@ -403,7 +409,7 @@ def _fit_kind(
     designs, r1, u0, r2, f0, ud, fd = _prepare(traces, window, opts, kind, masks)
     prob = _Problem(designs, kind, r1, r2, ud, fd)
     stages["operators_s"] = time.perf_counter() - t0
-    eps = prob.min_slope()
+    eps = prob.min_slope(opts.min_slope_fraction)
     # With a coupling network the fit alternates: the linear part and S on x − Λ, then Λ on the residual
     # (block coordinate descent on the joint objective), because H2's load operators and Λ can each
     # explain part of the same cross-coupled motion.
