@@ -212,6 +212,13 @@ class ControllerConfig(Section):
     delay_filter_s: float = Field(
         0.0, ge=0.0, le=1e-3, description="delay compensation: low-pass of the error in its lead (s)"
     )
+    delay_filter_taps: int = Field(
+        1,
+        ge=1,
+        le=2,
+        description="delay compensation: 2 also averages the error in its lead over two ticks (a zero at "
+        "the Nyquist frequency, where a resonance near half the loop rate aliases); 1: no average",
+    )
     load_compensation: Literal["auto", "compliance", "none"] = Field(
         "auto", description="add F/k_s to H: auto = when the model has no load branch"
     )

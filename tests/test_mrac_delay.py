@@ -12,6 +12,7 @@ from test_control import _model
 
 from drivers.base import Measurement
 from rtloop.config import RigConfig
+from rtloop.control import kernels as CK
 from rtloop.control.mrac import MracController, MracSettings
 from rtloop.hysteresis import HysteresisModel
 
@@ -31,6 +32,7 @@ def _delayed_loop(
     k: float = 3000.0,
     s: float = 1500.0,
     filter_s: float = 0.0,
+    taps: int = 1,
 ) -> dict[str, np.ndarray]:
     """The quasistatic MRAC against x_k = P[u_{k−D}] + d_k: P its own hysteresis model (so the inverse is
     exact), D ticks of pure delay; the compensation's delay set to D ticks (the model has none)."""
@@ -45,12 +47,13 @@ def _delayed_loop(
         delay_compensation="smith" if compensate else "none",
         delay_lag_s=delay_ticks * T - 0.5 * T,
         delay_filter_s=filter_s,
+        delay_filter_taps=taps,
     )
     ctrl = MracController(model, st)
     m = Measurement()
     pending = [math.nan] * delay_ticks  # u of the last D ticks, oldest first
     z = R_UM  # at rest at the reference until the first command arrives
-    out: dict[str, list[float]] = {"h": [], "e": [], "e_hat": [], "d": []}
+    out: dict[str, list[float]] = {"h": [], "e": [], "e_hat": [], "d": [], "e_lead": []}
     for i in range(n):
         if pending[0] == pending[0]:
             z = float(plant.step(pending[0], 0.0, T))
@@ -62,18 +65,19 @@ def _delayed_loop(
         out["e"].append(ctrl.e_um)
         out["e_hat"].append(ctrl.e_integrated_um)
         out["d"].append(d)
+        out["e_lead"].append(float(ctrl._cs[CK.X_SP_EF]) if compensate else math.nan)
     return {key: np.asarray(v) for key, v in out.items()}
 
 
-@pytest.mark.parametrize("filter_s", [0.0, 1.5e-4])
+@pytest.mark.parametrize(("filter_s", "taps"), [(0.0, 1), (1.5e-4, 1), (0.0, 2), (5e-5, 2)])
 def test_with_compensation_the_integrators_see_the_undelayed_error_whatever_the_delay(
-    filter_s: float,
+    filter_s: float, taps: int
 ) -> None:
     """ê = e − c(t) + c_a(t − τ_p) is the error of the undelayed design model, d − c: the same sequence
     for a delay of 1, 3 or 6 ticks, with or without the lead's low-pass; the error x − x_d is the
     disturbance less the correction applied D ticks before (c_a = x_d − H on a constant reference),
     which leads by the delay (c_a = c + τ_p ċ)."""
-    runs = {d: _delayed_loop(d, True, filter_s=filter_s) for d in (1, 3, 6)}
+    runs = {d: _delayed_loop(d, True, filter_s=filter_s, taps=taps) for d in (1, 3, 6)}
     for d in (3, 6):
         np.testing.assert_allclose(runs[d]["e_hat"], runs[1]["e_hat"], atol=1e-9)
     for d, r in runs.items():
@@ -83,11 +87,22 @@ def test_with_compensation_the_integrators_see_the_undelayed_error_whatever_the_
     # 300 Hz tone is attenuated, more than by the law without it at its own tuned gains (k = 3000, s = 90)
     for r in runs.values():
         assert abs(float(np.mean(r["e"][2000:]))) < 1e-3
-    if filter_s > 0.0:
+    if filter_s > 0.0 or taps > 1:
         return
     tone = 0.2 / math.sqrt(2)
     plain = float(np.std(_delayed_loop(3, False, k=3000.0, s=90.0)["e"][2000:]))
     assert float(np.std(runs[3]["e"][2000:])) < min(0.6 * tone, 0.75 * plain)
+
+
+def test_the_two_tick_average_of_the_lead_is_the_mean_of_the_last_two_predicted_errors() -> None:
+    """``delay_filter_taps = 2`` (no low-pass): the error in the correction's lead is (ê_n + ê_{n−1})/2,
+    which has a zero at the Nyquist frequency; with 1 it is ê_n itself."""
+    two = _delayed_loop(3, True, n=600, taps=2)
+    np.testing.assert_allclose(two["e_lead"][1:], 0.5 * (two["e_hat"][1:] + two["e_hat"][:-1]), atol=1e-12)
+    one = _delayed_loop(3, True, n=600, taps=1)
+    np.testing.assert_allclose(one["e_lead"], one["e_hat"], atol=1e-12)
+    with pytest.raises(ValueError):
+        RigConfig.model_validate({"controller": {"delay_compensation": "smith", "delay_filter_taps": 3}})
 
 
 def test_without_compensation_the_same_gains_ring_behind_the_delay() -> None:

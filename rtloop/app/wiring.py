@@ -78,6 +78,7 @@ def mrac_settings(cfg: ControllerConfig, period_s: float, u_min_v: float, u_max_
         delay_compensation=cfg.delay_compensation,
         delay_lag_s=cfg.delay_lag_s,
         delay_filter_s=cfg.delay_filter_s,
+        delay_filter_taps=cfg.delay_filter_taps,
     )
 
 

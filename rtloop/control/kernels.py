@@ -40,7 +40,8 @@ C_RATE_PLANNED = 16  # 1: the inverse's rate-dependent weights follow the planne
 C_SMITH = 17  # 1: delay compensation (a Smith predictor: an addition to the paper, see rtloop.control.mrac)
 C_SP_DELAY = 18  # its delay τ_p (s): the model's input delay + half a period + delay_lag_s
 C_SP_TAUF = 19  # the low-pass (s) of the error in the correction's lead
-C_HEADER = 20
+C_SP_AVG = 20  # 1: that error also averaged over the last two ticks (a zero at the Nyquist frequency)
+C_HEADER = 21
 
 # controller state
 X_INIT, X_TPREV, X_XPREV, X_XDOT, X_I1, X_I2 = 0, 1, 2, 3, 4, 5
@@ -51,7 +52,8 @@ X_T0, X_T1, X_T2, X_T3 = 20, 21, 22, 23  # and their times
 X_EP = 24  # the error the integrators take: e, or with delay compensation the predicted error ê (µm)
 X_SP_I, X_SP_N = 25, 26  # the correction history's newest slot and its number of entries
 X_SP_EF = 27  # ê through the low-pass C_SP_TAUF (µm)
-X_HEADER = 28
+X_SP_EPREV = 28  # the previous tick's ê (µm), for the two-tick average C_SP_AVG
+X_HEADER = 29
 # after the header: the reference model's state and its scratch (2n), then the correction history of the
 # delay compensation: its times (s), then its values (µm), a ring of equal halves (none when it is off)
 
@@ -223,7 +225,11 @@ def mrac_step(
             ei = e - c + past_correction(cs, o_sp, t, tau_p)
             tf = cp[C_SP_TAUF]
             a = math.exp(-dt / tf) if (tf > 0.0 and not first) else 0.0
-            cs[X_SP_EF] = a * cs[X_SP_EF] + (1.0 - a) * ei
+            # the two-tick average (1 + z⁻¹)/2 has a zero at the Nyquist frequency, where a resonance
+            # near half the loop rate aliases, for half a tick of delay (9° at 500 Hz and 10 kHz)
+            el = 0.5 * (ei + cs[X_SP_EPREV]) if (cp[C_SP_AVG] > 0.5 and not first) else ei
+            cs[X_SP_EPREV] = ei
+            cs[X_SP_EF] = a * cs[X_SP_EF] + (1.0 - a) * el
             ca = c + tau_p * ((k + s) * cs[X_SP_EF] + (1.0 + k * s) * cs[X_I1])
             push_correction(cs, o_sp, t, ca)
             H = H_ff - ca

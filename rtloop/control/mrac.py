@@ -39,7 +39,10 @@ which sets the crossover of the integrating law and makes it amplify the inverse
 quasistatic law's correction c = (k + s)∫ê + (1 + k s)∬ê is then applied as c_a = c + τ_p ċ (it leads by
 the delay, as x_m does; ċ = (k + s) ê + (1 + k s)∫ê, no differentiation; the ê in it through a one-pole
 low-pass of ``delay_filter_s``, 0: none, since it passes ê with a gain τ_p (k + s) ≈ 1 up to the stage's
-resonance, which a low, sharp one answers), and the integrators take the
+resonance, which a low, sharp one answers; with ``delay_filter_taps = 2`` also averaged over the last two
+ticks, (1 + z⁻¹)/2, a zero at the Nyquist frequency for half a tick of delay: a resonance near half the
+loop rate aliases there, and the one-pole low-pass that reaches as far down costs 25° at 500 Hz against
+9°), and the integrators take the
 error a Smith predictor gives, ê = e − c(t) + c_a(t − τ_p), the error of the design model without the
 delay (a disturbance d on x gives ê = d − c whatever τ_p, and x − x_m = d − c_a(t − τ_p)). With it off the
 law is bit for bit the one above. History: the applied corrections of the last τ_p (a ring in the state,
@@ -111,6 +114,7 @@ class MracSettings:
     delay_compensation: Literal["none", "smith"] = "none"
     delay_lag_s: float = 0.0
     delay_filter_s: float = 0.0
+    delay_filter_taps: int = 1
 
 
 class MracController:
@@ -148,6 +152,7 @@ class MracController:
         cp[CK.C_SMITH] = 1.0 if smith else 0.0
         cp[CK.C_SP_DELAY] = max(0.0, model.input_delay_s + 0.5 * st.period_s + st.delay_lag_s)
         cp[CK.C_SP_TAUF] = st.delay_filter_s
+        cp[CK.C_SP_AVG] = 1.0 if st.delay_filter_taps == 2 else 0.0
         cp[CK.C_REFKIND] = CK.REF_TRANSFER_FUNCTION if ref is not None else CK.REF_TRAJECTORY
         cp[CK.C_NREF] = n
         cp[CK.C_T] = st.period_s
