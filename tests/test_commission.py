@@ -49,6 +49,15 @@ def test_commission_the_simulated_rig_end_to_end_and_resume(tmp_path: Path) -> N
     # closed-loop verification across the band, none at the paper's four frequencies
     freqs = [row["freq_hz"] for row in summary["verify"]]
     assert len(freqs) >= 3 and not {5.0, 20.0, 50.0, 100.0} & set(freqs)
+    # every delay-compensation setting the search chose is in the written rig, the two-tick average too
+    written = tomllib.loads((out / "rig.toml").read_text(encoding="utf-8"))["controller"]
+    tuned = json.loads((out / "state.json").read_text())["stages"]["tune"]["params"]
+    for key in ("delay_lag_s", "delay_filter_s", "delay_filter_taps"):
+        assert written[key] == tuned[key], key
+    assert written["delay_filter_taps"] in (1, 2)
+    # identified with every branch slope bounded below (a well-conditioned inverse)
+    fit = json.loads((out / "model.json").read_text())["fit"]
+    assert fit["options"]["min_slope_fraction"] == 0.25
     # the commissioned rig runs the MRAC
     run = run_cli(
         "run", str(out / "rig.toml"), "--duration", "0.3", "--set", "loop.clock='virtual'", "--json"

@@ -81,17 +81,29 @@ def test_tune_tracking_chooses_gains_and_checks_their_margin() -> None:
 
 @pytest.mark.timeout(600)
 def test_with_the_delay_compensation_the_search_also_chooses_its_delay() -> None:
-    """Each (k, s) is tried at every delay of DELAY_LAG_GRID_S and low-pass of DELAY_FILTER_GRID_S, and
-    the margin also moves that delay ±30 µs."""
-    from rtloop.app.tune_tracking import DELAY_FILTER_GRID_S, DELAY_LAG_GRID_S
+    """Each (k, s) is tried at each low-pass of DELAY_FILTER_GRID_S, the best then at every delay of
+    DELAY_LAG_GRID_S with every filter of DELAY_FILTERS (the two-tick average among them), and the margin
+    also moves that delay ±30 µs."""
+    from rtloop.app.tune_tracking import (
+        DELAY_FILTER_GRID_S,
+        DELAY_FILTERS,
+        DELAY_LAG_GRID_S,
+        tracking_evaluations,
+    )
 
     r = run_cli("tune", str(CONFIGS / "sim.toml"), "--criterion", "tracking", "--k-grid", "4000:4000:1",
                 "--s-grid", "480:480:1", "--lag-grid", "0", "--set", "controller.delay_compensation='smith'",
                 "--json", timeout=600)  # fmt: skip
     assert r.returncode == 0, r.stderr
     obj = json.loads(r.stdout)
-    assert obj["delay_lag_s"] in DELAY_LAG_GRID_S and obj["delay_filter_s"] in DELAY_FILTER_GRID_S
-    assert obj["evaluated"] >= len(DELAY_LAG_GRID_S) * len(DELAY_FILTER_GRID_S) + 7
+    assert obj["delay_lag_s"] in DELAY_LAG_GRID_S
+    assert (obj["delay_filter_s"], obj["delay_filter_taps"]) in DELAY_FILTERS
+    tried = {(r["delay_lag_s"], r["delay_filter_s"], r["delay_filter_taps"]) for r in obj["margin"]}
+    assert (obj["delay_lag_s"], obj["delay_filter_s"], obj["delay_filter_taps"]) in tried
+    # the grid at each filter, the best at every delay and filter (less the grid's own), the lag, the margin
+    n_grid = len(DELAY_FILTER_GRID_S)
+    assert obj["evaluated"] >= n_grid + len(DELAY_LAG_GRID_S) * len(DELAY_FILTERS) - n_grid + 1 + 7
+    assert tracking_evaluations(1, 1, 1, smith=True) >= obj["evaluated"] - 1
     assert len(obj["margin"]) == 7 and all(m["ok"] for m in obj["margin"])
     shifted = {round(m["delay_lag_s"] - obj["delay_lag_s"], 9) for m in obj["margin"]}
     assert shifted == {0.0, 3e-5, -3e-5}

@@ -155,6 +155,7 @@ def commission_text(s: dict[str, Any]) -> str:
             f"  model {s['model_kind']}; k = {g['k']:g}, s = {g['s']:g}, lag_s = {g.get('lag_s', 0):g}"
             + (f", delay_lag_s = {g['delay_lag_s']:g}" if "delay_lag_s" in g else "")
             + (f", delay_filter_s = {g['delay_filter_s']:g}" if "delay_filter_s" in g else "")
+            + (f", delay_filter_taps = {g['delay_filter_taps']:g}" if "delay_filter_taps" in g else "")
         )
     for r in s.get("verify", []):
         mark = "ok" if r["ok"] else "over"

@@ -220,6 +220,13 @@ def stage_excite(ctx: Context) -> dict[str, Any]:
     return {**rec, "gain_um_per_v": gain, "design": d.describe(), "table": str(table)}
 
 
+MIN_SLOPE_FRACTION = 0.25
+"""The identification's lower bound on every branch slope of H1, as a fraction of the record's mean slope
+(``FitOptions.min_slope_fraction``): the weights of operators the excitation hardly moves (thresholds
+beyond its loops) otherwise settle at ≈ 0 next to a compensating peak, and the inverse, through that
+plateau, jumps volts in a tick (7.5 V at 28 µm on the sweep of a plant with wider loops)."""
+
+
 def stage_identify(ctx: Context) -> dict[str, Any]:
     """The CRPI family on the excitation record; every candidate written to ``DIR/identify/``."""
     from rtloop.hysteresis.model import ModelKind
@@ -242,6 +249,7 @@ def stage_identify(ctx: Context) -> dict[str, Any]:
             hidden=8,
             input_delay_s=None,
             max_delay_s=1e-3,
+            min_slope_fraction=MIN_SLOPE_FRACTION,
         )
         res = identify([tr], None, opts)
         path = folder / f"{kind}.json"
@@ -250,7 +258,13 @@ def stage_identify(ctx: Context) -> dict[str, Any]:
             "window_s": None,
             "metrics": dict(res.metrics),
             "seconds": res.seconds,
-            "options": {"operators": 32, "deadzones": 8, "hidden": 8, "delay_s": "auto"},
+            "options": {
+                "operators": 32,
+                "deadzones": 8,
+                "hidden": 8,
+                "delay_s": "auto",
+                "min_slope_fraction": MIN_SLOPE_FRACTION,
+            },
             "excitation": ctx.stages["excite"]["design"],
             "source": "rtloop commission",
         }
@@ -535,7 +549,7 @@ def stage_write(ctx: Context) -> dict[str, Any]:
         "controller.lag_s": (p.get("lag_s", rig.config.controller.lag_s), why_tune),
         "controller.reference_model.kind": ("trajectory", "x_m = x_d: track the planned trajectory"),
     }
-    for key in ("delay_lag_s", "delay_filter_s"):
+    for key in ("delay_lag_s", "delay_filter_s", "delay_filter_taps"):
         if key in p:
             values[f"controller.{key}"] = (p[key], why_tune)
     header = [

@@ -10,12 +10,13 @@ model; the virtual clock); the figure of merit is the mean over six log-spaced b
 RMS of x − x_d (µm), after ``settle_s``.
 
 Search: a grid over k (log-spaced, scaled with the loop rate) × s (fractions of k) (× the delay
-compensation's ``delay_lag_s`` × ``delay_filter_s`` when the rig has it on), then the lead beyond the
-model's delay (``lag_s``) at the best pair, then the stability margin: in order of merit (up to six gain
-pairs; the same pair at another lead or delay is not tried again), a candidate is kept only when each
-of (1.2k, s), (0.8k, s), (k, 1.2s), (k, 0.8s) and (1.2k, 1.2s) (and ``delay_lag_s`` ± 30 µs) runs without
-ringing — no fault, a finite output, an error within twice the candidate's and, above the band, within
-three times the candidate's (an oscillation near the loop's crossover shows there first).
+compensation's ``delay_filter_s`` at one ``delay_lag_s`` when the rig has it on; then, at the best of the
+grid, its ``delay_lag_s`` × the lead's filter, a one-pole low-pass and/or the two-tick average), then the
+lead beyond the model's delay (``lag_s``) at the best pair, then the stability margin: in order of merit
+(up to six gain pairs; the same pair at another lead or delay is not tried again), a candidate is kept
+only when each of (1.2k, s), (0.8k, s), (k, 1.2s), (k, 0.8s) and (1.2k, 1.2s) (and ``delay_lag_s`` ± 30 µs)
+runs without ringing — no fault, a finite output, an error within twice the candidate's and, above the
+band, within three times the candidate's (an oscillation near the loop's crossover shows there first).
 
 The PID baseline of ``rtloop bench paper --rig`` is chosen on the same test (:func:`tune_pid`).
 """
@@ -48,11 +49,18 @@ S_FRACTIONS = (0.03, 0.06, 0.12, 0.25)
 LAG_GRID_S = (-6e-5, -3e-5, 0.0, 3e-5)
 SMITH_S_FRACTIONS = (0.12, 0.25, 0.5)
 """s grid as fractions of k with the delay compensation (its undelayed loop takes a larger k s)."""
-DELAY_LAG_GRID_S = (-1.2e-4, -9e-5, -6e-5)
-"""With the delay compensation, its delay beyond the model's input delay and the half-period hold (s):
-searched with k and s (an identified input delay also absorbs the phase of what the model lacks)."""
+DELAY_LAG_GRID_S = (-1.5e-4, -1.2e-4, -9e-5, -6e-5, -3e-5)
+"""With the delay compensation, its delay beyond the model's input delay and the half-period hold (s): at
+the best gains of the grid (an identified input delay also absorbs the phase of what the model lacks)."""
+DELAY_LAG_COARSE_S = -9e-5
+"""The delay the (k, s) grid runs at, before the delay and the lead's filter are searched at its best."""
 DELAY_FILTER_GRID_S = (0.0, 1.5e-4)
-"""And the low-pass of its lead (s): none, or a corner near 1 kHz, below a stiff stage's resonance."""
+"""The low-pass of its lead (s): none, or a corner near 1 kHz, below a stiff stage's resonance; each of
+these with the (k, s) grid."""
+DELAY_FILTERS = ((0.0, 1), (1.5e-4, 1), (0.0, 2), (5e-5, 2))
+"""(``delay_filter_s``, ``delay_filter_taps``) tried at the best gains with every delay: the two-tick
+average (a zero at the Nyquist frequency, half a tick of delay) keeps a resonance near half the loop rate
+out of the lead for less phase at 400–900 Hz than the one-pole low-pass."""
 DELAY_MARGIN_S = 3e-5
 """The delay compensation's delay must also hold ±30 µs off without ringing."""
 
@@ -309,11 +317,19 @@ def _search(
     extra: list[dict[str, float]] | None,
     keys: tuple[str, str],
     shifts: Sequence[dict[str, float]] = (),
+    refine: Sequence[Sequence[dict[str, float]]] = (),
 ) -> tuple[dict[str, float], TrackResult, list[TrackResult], list[dict[str, float]]]:
+    """The grid; then each stage of ``refine`` and then ``extra``, its variants applied to the best so
+    far; then the margin check in order of merit."""
     results = ev(grid)
-    if extra:
+    for stage in [*refine, *([extra] if extra else [])]:
         best = min(results, key=TrackResult.rank)
-        results += ev([{**best.params, **e} for e in extra if {**best.params, **e} != best.params])
+        seen = {tuple(sorted(r.params.items())) for r in results}
+        cands = [{**best.params, **e} for e in stage]
+        cands = [c for c in cands if tuple(sorted(c.items())) not in seen]
+        cands = [c for i, c in enumerate(cands) if c not in cands[:i]]
+        if cands:
+            results += ev(cands)
     ranked = sorted((r for r in results if r.ok), key=TrackResult.rank)
     if not ranked:
         raise BadInputError("tune", "--criterion tracking", "no candidate tracked the sweep without a fault")
@@ -369,12 +385,19 @@ def tune_tracking(
         fr = s_fractions or (SMITH_S_FRACTIONS if smith else S_FRACTIONS)
         grid = [{"k": k, "s": round(k * f, 6)} for k in ks for f in fr]
     shifts: list[dict[str, float]] = []
+    refine: list[list[dict[str, float]]] = []
     if smith:
         grid = [
-            {**g, "delay_lag_s": d, "delay_filter_s": f}
+            {**g, "delay_lag_s": DELAY_LAG_COARSE_S, "delay_filter_s": f, "delay_filter_taps": 1}
             for g in grid
-            for d in DELAY_LAG_GRID_S
             for f in DELAY_FILTER_GRID_S
+        ]
+        refine = [
+            [
+                {"delay_lag_s": d, "delay_filter_s": f, "delay_filter_taps": n}
+                for d in DELAY_LAG_GRID_S
+                for f, n in DELAY_FILTERS
+            ]
         ]
         shifts = [{"delay_lag_s": DELAY_MARGIN_S}, {"delay_lag_s": -DELAY_MARGIN_S}]
     extra = [{"lag_s": lag} for lag in lag_grid]
@@ -386,7 +409,7 @@ def tune_tracking(
             ref, load = write_test_files(test, rig.config.loop.period_s, Path(tmp))
             base = [*overrides, "controller.kind='mrac'"]
             ev = Evaluator(str(rig_path), base, replace, test, (str(ref), str(load)), ex, n_workers, progress)
-            params, best, margin, rejected = _search(ev, grid, extra, ("k", "s"), shifts)
+            params, best, margin, rejected = _search(ev, grid, extra, ("k", "s"), shifts, refine)
     finally:
         if own:
             ex.shutdown()
@@ -398,7 +421,8 @@ def tracking_evaluations(n_k: int, n_s: int, n_lag: int, smith: bool = False) ->
     """Runs :func:`tune_tracking` makes when the first candidate passes its margin check (``smith``: the
     delay compensation on, so the grid also spans its delay)."""
     if smith:
-        return n_k * n_s * len(DELAY_LAG_GRID_S) * len(DELAY_FILTER_GRID_S) + n_lag - 1 + 7
+        n_refine = len(DELAY_LAG_GRID_S) * len(DELAY_FILTERS) - len(DELAY_FILTER_GRID_S)
+        return n_k * n_s * len(DELAY_FILTER_GRID_S) + n_refine + n_lag - 1 + 7
     return n_k * n_s + n_lag - 1 + 5
 
 

@@ -126,6 +126,7 @@ def tracking(args: argparse.Namespace) -> int:
         f"best k = {p['k']:g}, s = {p['s']:g}, lag_s = {p.get('lag_s', 0.0):g}"
         + (f", delay_lag_s = {p['delay_lag_s']:g}" if "delay_lag_s" in p else "")
         + (f", delay_filter_s = {p['delay_filter_s']:g}" if "delay_filter_s" in p else "")
+        + (f", delay_filter_taps = {p['delay_filter_taps']:g}" if "delay_filter_taps" in p else "")
         + ": mean band RMSE "
         f"{b.merit_um:.4f} µm, worst band {b.worst_band_um:.4f} µm ({edges[0]:.3g}–{edges[-1]:.3g} Hz log "
         f"sweep, ±{res.test.amplitude_um:g} µm about {res.test.centre_um:g} µm)\n"
