@@ -81,12 +81,13 @@ def test_tune_tracking_chooses_gains_and_checks_their_margin() -> None:
 
 @pytest.mark.timeout(600)
 def test_with_the_delay_compensation_the_search_also_chooses_its_delay() -> None:
-    """Each (k, s) is tried at each low-pass of DELAY_FILTER_GRID_S, the best then at every delay of
-    DELAY_LAG_GRID_S with every filter of DELAY_FILTERS (the two-tick average among them), and the margin
-    also moves that delay ±30 µs."""
+    """Each (k, s) is tried at each low-pass of DELAY_FILTER_GRID_S and delay of DELAY_LAG_COARSE_S, the
+    best then at every delay of DELAY_LAG_GRID_S with every filter of DELAY_FILTERS (the two-tick average
+    among them), and the margin also moves that delay ±30 µs."""
     from rtloop.app.tune_tracking import (
         DELAY_FILTER_GRID_S,
         DELAY_FILTERS,
+        DELAY_LAG_COARSE_S,
         DELAY_LAG_GRID_S,
         tracking_evaluations,
     )
@@ -101,7 +102,7 @@ def test_with_the_delay_compensation_the_search_also_chooses_its_delay() -> None
     tried = {(r["delay_lag_s"], r["delay_filter_s"], r["delay_filter_taps"]) for r in obj["margin"]}
     assert (obj["delay_lag_s"], obj["delay_filter_s"], obj["delay_filter_taps"]) in tried
     # the grid at each filter, the best at every delay and filter (less the grid's own), the lag, the margin
-    n_grid = len(DELAY_FILTER_GRID_S)
+    n_grid = len(DELAY_LAG_COARSE_S) * len(DELAY_FILTER_GRID_S)
     assert obj["evaluated"] >= n_grid + len(DELAY_LAG_GRID_S) * len(DELAY_FILTERS) - n_grid + 1 + 7
     assert tracking_evaluations(1, 1, 1, smith=True) >= obj["evaluated"] - 1
     assert len(obj["margin"]) == 7 and all(m["ok"] for m in obj["margin"])

@@ -10,7 +10,7 @@ model; the virtual clock); the figure of merit is the mean over six log-spaced b
 RMS of x − x_d (µm), after ``settle_s``.
 
 Search: a grid over k (log-spaced, scaled with the loop rate) × s (fractions of k) (× the delay
-compensation's ``delay_filter_s`` at one ``delay_lag_s`` when the rig has it on; then, at the best of the
+compensation's ``delay_filter_s`` at two ``delay_lag_s`` when the rig has it on; then, at the best of the
 grid, its ``delay_lag_s`` × the lead's filter, a one-pole low-pass and/or the two-tick average), then the
 lead beyond the model's delay (``lag_s``) at the best pair, then the stability margin: in order of merit
 (up to six gain pairs; the same pair at another lead or delay is not tried again), a candidate is kept
@@ -52,8 +52,10 @@ SMITH_S_FRACTIONS = (0.12, 0.25, 0.5)
 DELAY_LAG_GRID_S = (-1.5e-4, -1.2e-4, -9e-5, -6e-5, -3e-5)
 """With the delay compensation, its delay beyond the model's input delay and the half-period hold (s): at
 the best gains of the grid (an identified input delay also absorbs the phase of what the model lacks)."""
-DELAY_LAG_COARSE_S = -9e-5
-"""The delay the (k, s) grid runs at, before the delay and the lead's filter are searched at its best."""
+DELAY_LAG_COARSE_S = (-1.2e-4, -9e-5)
+"""The delays the (k, s) grid runs at, before the delay and the lead's filter are searched at its best
+(two: a pair's best delay moves with its gains, by −30 µs from (4000, 1000) to (4000, 480) on the third
+plant of the README, whose merit is 17 % worse at −90 µs)."""
 DELAY_FILTER_GRID_S = (0.0, 1.5e-4)
 """The low-pass of its lead (s): none, or a corner near 1 kHz, below a stiff stage's resonance; each of
 these with the (k, s) grid."""
@@ -388,8 +390,9 @@ def tune_tracking(
     refine: list[list[dict[str, float]]] = []
     if smith:
         grid = [
-            {**g, "delay_lag_s": DELAY_LAG_COARSE_S, "delay_filter_s": f, "delay_filter_taps": 1}
+            {**g, "delay_lag_s": d, "delay_filter_s": f, "delay_filter_taps": 1}
             for g in grid
+            for d in DELAY_LAG_COARSE_S
             for f in DELAY_FILTER_GRID_S
         ]
         refine = [
@@ -421,8 +424,9 @@ def tracking_evaluations(n_k: int, n_s: int, n_lag: int, smith: bool = False) ->
     """Runs :func:`tune_tracking` makes when the first candidate passes its margin check (``smith``: the
     delay compensation on, so the grid also spans its delay)."""
     if smith:
-        n_refine = len(DELAY_LAG_GRID_S) * len(DELAY_FILTERS) - len(DELAY_FILTER_GRID_S)
-        return n_k * n_s * len(DELAY_FILTER_GRID_S) + n_refine + n_lag - 1 + 7
+        n_grid = len(DELAY_LAG_COARSE_S) * len(DELAY_FILTER_GRID_S)
+        n_refine = len(DELAY_LAG_GRID_S) * len(DELAY_FILTERS) - n_grid
+        return n_k * n_s * n_grid + n_refine + n_lag - 1 + 7
     return n_k * n_s + n_lag - 1 + 5
 
 
