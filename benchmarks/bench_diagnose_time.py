@@ -7,8 +7,9 @@ workers (``rtloop.app.diagnose.diagnose_traces`` on ``make_case(truth, seed)`` o
 
 Each timing is a fresh process of each interpreter (``--python``, repeatable; this one first), the
 interpreters alternating within a round so that both see the same load; a short warm-up case per
-interpreter compiles the numba kernels into its cache first. It prints every run with the verdict
-(effects, shrink, unexplained share) and the load average, then the median per case and interpreter.
+interpreter compiles the numba kernels into its cache first. It prints every run (wall time, and the CPU
+time of the process and its workers) with the verdict (effects, shrink, unexplained share) and the load
+average, then the medians per case and interpreter.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -39,7 +41,9 @@ print(json.dumps({"seconds": dt, "effects": v["effects"], "shrink_pct": v["shrin
 
 
 def run_one(python: str, truth: str, seed: int, duration_s: float) -> dict[str, Any]:
-    """One diagnosis in a fresh process of ``python``; its time and verdict."""
+    """One diagnosis in a fresh process of ``python``: its time, the CPU time of it and its workers
+    (case generation included; far less sensitive to other jobs' load than the wall time) and verdict."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     out = subprocess.run(
         [python, "-c", CHILD, truth, str(seed), str(duration_s)],
         check=True,
@@ -47,6 +51,8 @@ def run_one(python: str, truth: str, seed: int, duration_s: float) -> dict[str, 
         text=True,
     )
     res: dict[str, Any] = json.loads(out.stdout.strip().splitlines()[-1])
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    res["cpu_s"] = after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime
     res["load"] = os.getloadavg()[0]
     return res
 
@@ -76,7 +82,8 @@ def main() -> None:
                 r.update(python=py, truth=truth, seed=seed, round=rnd)
                 runs.append(r)
                 print(
-                    f"round {rnd} {truth}:{seed} {py}: {r['seconds']:.1f} s  load {r['load']:.2f}  "
+                    f"round {rnd} {truth}:{seed} {py}: {r['seconds']:.1f} s (CPU {r['cpu_s']:.0f} s)  "
+                    f"load {r['load']:.2f}  "
                     f"{'+'.join(r['effects']) or '-'} shrink {r['shrink_pct']:.3f} "
                     f"unexplained {r['unexplained_pct']:.3f}",
                     flush=True,
@@ -86,10 +93,12 @@ def main() -> None:
         for py in pythons:
             mine = [r for r in runs if r["python"] == py and r["truth"] == truth and r["seed"] == seed]
             ts = [r["seconds"] for r in mine]
+            cpu = [r["cpu_s"] for r in mine]
             loads = [r["load"] for r in mine]
             print(
                 f"  {truth}:{seed}  {py}: median {statistics.median(ts):.1f}  runs "
-                f"{', '.join(f'{t:.1f}' for t in ts)}  load {min(loads):.1f}-{max(loads):.1f}"
+                f"{', '.join(f'{t:.1f}' for t in ts)}  CPU median {statistics.median(cpu):.0f}  "
+                f"load {min(loads):.1f}-{max(loads):.1f}"
             )
     if a.out is not None:
         a.out.write_text(json.dumps(runs, indent=1))
