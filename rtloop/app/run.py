@@ -129,7 +129,7 @@ def lean_cache_loads() -> None:
             del target_context.refresh
 
     load_overload._rtloop_lean = True  # type: ignore[attr-defined]
-    caching.Cache.load_overload = load_overload
+    caching.Cache.load_overload = load_overload  # type: ignore[method-assign]
 
 
 def kernels_cached() -> bool:
