@@ -150,13 +150,9 @@ def commission_text(s: dict[str, Any]) -> str:
         f"  stages done: {', '.join(s['stages_done']) or 'none'} in {s['seconds']:.0f} s",
     ]
     if "gains" in s:
-        g = s["gains"]
-        lines.append(
-            f"  model {s['model_kind']}; k = {g['k']:g}, s = {g['s']:g}, lag_s = {g.get('lag_s', 0):g}"
-            + (f", delay_lag_s = {g['delay_lag_s']:g}" if "delay_lag_s" in g else "")
-            + (f", delay_filter_s = {g['delay_filter_s']:g}" if "delay_filter_s" in g else "")
-            + (f", delay_filter_taps = {g['delay_filter_taps']:g}" if "delay_filter_taps" in g else "")
-        )
+        from rtloop.app.tune_tracking import gains_text
+
+        lines.append(f"  model {s['model_kind']}; {gains_text(s['gains'])}")
     for r in s.get("verify", []):
         mark = "ok" if r["ok"] else "over"
         lines.append(

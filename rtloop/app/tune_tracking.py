@@ -420,6 +420,16 @@ def tune_tracking(
     return TrackingTuneResult(params, best, margin, test, len(ev.done), rejected, ev.done)
 
 
+def gains_text(p: dict[str, float]) -> str:
+    """The tracking search's choice in words: k, s (1/s), lag_s and, when searched, the delay
+    compensation's delay_lag_s, delay_filter_s (s) and delay_filter_taps."""
+    text = f"k = {p['k']:g}, s = {p['s']:g}, lag_s = {p.get('lag_s', 0.0):g}"
+    for key in ("delay_lag_s", "delay_filter_s", "delay_filter_taps"):
+        if key in p:
+            text += f", {key} = {p[key]:g}"
+    return text
+
+
 def tracking_evaluations(n_k: int, n_s: int, n_lag: int, smith: bool = False) -> int:
     """Runs :func:`tune_tracking` makes when the first candidate passes its margin check (``smith``: the
     delay compensation on, so the grid also spans its delay)."""

@@ -90,6 +90,7 @@ def tracking(args: argparse.Namespace) -> int:
         LAG_GRID_S,
         S_FRACTIONS,
         SMITH_S_FRACTIONS,
+        gains_text,
         tracking_evaluations,
         tune_tracking,
     )
@@ -123,11 +124,7 @@ def tracking(args: argparse.Namespace) -> int:
     b = res.best
     edges = res.test.band_edges()
     text = (
-        f"best k = {p['k']:g}, s = {p['s']:g}, lag_s = {p.get('lag_s', 0.0):g}"
-        + (f", delay_lag_s = {p['delay_lag_s']:g}" if "delay_lag_s" in p else "")
-        + (f", delay_filter_s = {p['delay_filter_s']:g}" if "delay_filter_s" in p else "")
-        + (f", delay_filter_taps = {p['delay_filter_taps']:g}" if "delay_filter_taps" in p else "")
-        + ": mean band RMSE "
+        f"best {gains_text(p)}: mean band RMSE "
         f"{b.merit_um:.4f} µm, worst band {b.worst_band_um:.4f} µm ({edges[0]:.3g}–{edges[-1]:.3g} Hz log "
         f"sweep, ±{res.test.amplitude_um:g} µm about {res.test.centre_um:g} µm)\n"
         f"  ±20 % on k and s: {', '.join(f'{r.merit_um:.4f}' for r in res.margin)} µm, none rings; "
