@@ -7,7 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rtloop.diagnose.fit import calibrate, fit_effect, fit_gain_offset, make_dataset, score
+from rtloop.diagnose.dataset import make_dataset
+from rtloop.diagnose.fit import calibrate, fit_effect, fit_gain_offset, score
 from rtloop.diagnose.noise import noise_floor
 from rtloop.diagnose.run import Options, diagnose
 from rtloop.diagnose.selftest import RATE_HZ, excitation, selftest_twin, selftest_twin_config

@@ -127,7 +127,8 @@ def test_a_clean_recording_leaves_nothing_unexplained() -> None:
 def test_the_visible_part_of_a_disturbance_is_what_calibration_leaves() -> None:
     """A gain error of the reading is taken up whole by the calibrated twin's weights, pickup not at all:
     the self-test scores a reported band against what is left (:func:`visible_disturbance`)."""
-    from rtloop.diagnose.fit import calibrate, make_dataset, score
+    from rtloop.diagnose.dataset import make_dataset
+    from rtloop.diagnose.fit import calibrate, score
     from rtloop.diagnose.selftest import make_case, selftest_twin, visible_disturbance
 
     _, traces = make_case("none", 0, 4.0)

@@ -33,10 +33,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from rtloop.diagnose.dataset import Dataset
 from rtloop.diagnose.derived import creep_after_pct, remanence_um
 from rtloop.diagnose.design import TwinDesign, linear_param, theta_of
 from rtloop.diagnose.fit import (
-    Dataset,
     Scored,
     Slot,
     configured,

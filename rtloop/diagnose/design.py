@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rtloop.diagnose import kernels as DK
+from rtloop.diagnose.memo import BANKS
 from rtloop.diagnose.replay import Replay
 from rtloop.hysteresis import HysteresisModel, RateDependentPI
 from rtloop.identify.fit import _h1_from_theta
@@ -407,12 +408,20 @@ class TwinDesign:
         self.core = core
         self.post = PostChain.probe(config, drift_column=lay.col_drift >= 0)
 
+    @property
+    def bank_key(self) -> bytes:
+        """What the signals before the post chain depend on (the amplifier, the hysteresis and the
+        layout; not the post chain)."""
+        return b"|".join(a.tobytes() for a in (self.amp_p, self.core, self.mp, self.ms0))
+
     def signals(self, rep: Replay, samples: IntArray) -> FloatArray:
         """The signals at the recorded samples ``samples`` (increasing): rows × n_sig, the fixed signal
         last."""
         rows = np.ascontiguousarray(rep.pick[samples], dtype=np.int64)
         need = rep.needed(samples)
         out = np.zeros((rows.size, self.layout.n_sig))
+        key = self.bank_key
+        mode, bank = BANKS.lookup(rep, key, self.layout.n_sig)
         DK.design_run(
             rep.counts,
             rep.u_v,
@@ -425,7 +434,11 @@ class TwinDesign:
             rows,
             need,
             out,
+            mode,
+            bank,
         )
+        if mode == DK.BANK_FILL:
+            BANKS.keep(rep, key, bank)
         return out
 
 

@@ -28,78 +28,20 @@ from numpy.typing import NDArray
 from pydantic import ValidationError
 from scipy.optimize import least_squares, minimize, minimize_scalar
 
+from rtloop.diagnose.dataset import Dataset
 from rtloop.diagnose.derived import derived_of
 from rtloop.diagnose.design import Layout, TwinDesign, config_of, linear_bounds, model_of
-from rtloop.diagnose.replay import Hold, Replay, replay
-from rtloop.diagnose.split import TraceSplit, decimated, split_trace
+from rtloop.diagnose.memo import SOLVED
 from rtloop.diagnose.twin import Twin
 from rtloop.identify.lsq import bounded_lsq
-from rtloop.telemetry.tables import Trace
 from sim_backends.config import BoucWenParams, PlantConfig
 from sim_backends.effects import EFFECTS, Effect, FitParam, with_effect
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-MAX_FIT_ROWS = 24_000
-SEARCH_SHARE = 0.5
-MAX_SEARCH_ROWS = 12_000
 SHAPE_EDGE = 0.95
 SHAPE_SETTLED = 1e-5
-
-
-# ===================================================================================== the data
-@dataclass
-class Dataset:
-    """The recordings with their fine-grid replays, splits and the rows fits solve on."""
-
-    traces: list[Trace]
-    replays: list[Replay]
-    splits: list[TraceSplit]
-    fit_rows: list[IntArray]
-    search_rows: list[IntArray]
-    hold: Hold
-    floor_mse: float = 0.0
-    """The noise floor² (µm²) once known: the part of a fit's error no parameter can take."""
-
-    @property
-    def columns(self) -> list[str]:
-        """The data's columns (``f_n`` when some recording carries a load)."""
-        cols = ["t_s", "u_v", "x_um"]
-        if any(tr.has_load for tr in self.traces):
-            cols.append("f_n")
-        return cols
-
-    @property
-    def has_load(self) -> bool:
-        """Some recording carries a load."""
-        return any(tr.has_load for tr in self.traces)
-
-    @property
-    def drive_range_v(self) -> tuple[float, float]:
-        """The lowest and highest recorded drive (V)."""
-        u = np.concatenate([tr.u_v for tr in self.traces])
-        return float(np.min(u)), float(np.max(u))
-
-    @property
-    def fit_masks(self) -> list[NDArray[np.bool_]]:
-        """The fitting samples of each recording."""
-        return [s.fit for s in self.splits]
-
-
-def make_dataset(traces: list[Trace], internal_step_s: float, hold: Hold) -> Dataset:
-    """Split and replay ``traces`` for a twin stepping ``internal_step_s``."""
-    splits = [split_trace(tr) for tr in traces]
-    total = sum(int(s.fit.sum()) for s in splits)
-    fit_rows, search_rows = [], []
-    for tr, s in zip(traces, splits, strict=True):
-        share = int(s.fit.sum()) / max(1, total)
-        rows = decimated(s.fit, max(50, int(MAX_FIT_ROWS * share)))
-        fit_rows.append(rows)
-        early = s.fit & (np.arange(len(tr)) < SEARCH_SHARE * len(tr))
-        search_rows.append(decimated(early, max(50, int(MAX_SEARCH_ROWS * share))))
-    replays = [replay(tr, internal_step_s, hold) for tr in traces]
-    return Dataset(traces, replays, splits, fit_rows, search_rows, hold)
 
 
 # ===================================================================================== solving
@@ -112,6 +54,10 @@ class Solution:
     n_rows: int
     layout: Layout
     residual: FloatArray
+
+    def copy(self) -> Solution:
+        """The same solution in arrays of its own."""
+        return Solution(self.theta.copy(), self.sse, self.n_rows, self.layout, self.residual.copy())
 
 
 def _eps(data: Dataset) -> float:
@@ -134,6 +80,24 @@ def solve(
     recorded load and no load branch in the hysteresis, the stack's compliance 1/k_s is solved too."""
     load_path = data.has_load and (model is None or model.h2 is None)
     td = TwinDesign(config, model, linear_effects, shape, load_path)
+    key: tuple[Any, ...] = (
+        search,
+        shape,
+        load_path,
+        tuple(linear_effects),
+        td.bank_key,
+        td.post.packed.tobytes(),
+    )
+    key += (config.model_dump_json(),)
+    sol: Solution | None = SOLVED.get(data, key)
+    if sol is None:
+        sol = _solve(data, td, search)
+        SOLVED.put(data, key, sol)
+    return sol
+
+
+def _solve(data: Dataset, td: TwinDesign, search: bool) -> Solution:
+    """:func:`solve` of the design ``td``, computed."""
     lay = td.layout
     blocks, targets = [], []
     rows_all = data.search_rows if search else data.fit_rows

@@ -16,12 +16,15 @@ load-branch compliance, the drift rate) and L the post-hysteresis chain. One pas
 the amplifier and the hysteresis once (the block kernels of ``sim_backends`` and ``rtloop.hysteresis``, so
 the state evolves exactly as in the plant) and pushes every signal through L, given as a sparse state-space
 model per internal step (probed from the plant's own block kernels by :mod:`rtloop.diagnose.design`), with
-the sensor's delay ring per signal.
+the sensor's delay ring per signal. A fit that moves only the post chain can keep the amplifier and
+hysteresis part of a pass in a bank and run each evaluation's post chain alone
+(:class:`rtloop.diagnose.memo.Banks`): the same numbers, computed once.
 
 A CRPI model with an output operator S is linearised about its own H1 output h₀ (the reference weights):
 S(h) ≈ S(h₀) + σ(h₀)·(h − h₀), exact at the reference; calibration iterates it.
 
-Only the readings at the requested fine indices are written. Nothing here allocates per step.
+Only the readings at the requested fine indices are written, and readings are formed only where one is
+taken or a taken one looks back to it through the delay. Nothing here allocates per step.
 """
 
 from __future__ import annotations
@@ -53,6 +56,9 @@ K_SHAPE, K_DBETA, K_DGAMMA = 20, 21, 22  # Bouc–Wen shape columns ∂h₁/∂�
 K_COL_LOADPATH = 23  # signal index of the replayed load's own path (the stack compliance), −1: in the fixed
 K_INIT, K_INIT_A, K_INIT_B = 24, 25, 26  # initial_state: on, first and last turning points (V)
 K_LEN = 27
+
+# ------------------------------------------------------------------------------ design_run modes
+BANK_OFF, BANK_FILL, BANK_USE = 0, 1, 2
 
 # ------------------------------------------------------------------------------ post-chain header
 L_N, L_NNZ, L_DELAY, L_FRAC = 0, 1, 2, 3
@@ -164,6 +170,8 @@ def design_run(
     rows: IntArray,
     need: NDArray[np.bool_],
     out: FloatArray,
+    mode: int,
+    bank: FloatArray,
 ) -> None:
     """The signals' readings at the fine indices ``rows`` (increasing) into ``out[len(rows), nsig]``.
     ``need[j]``: the last internal step of fine interval j gives a reading that a row takes (see
@@ -173,6 +181,12 @@ def design_run(
     held over each fine interval; ``amp_p``: the amplifier block's packed parameters; ``core``: header
     (``K_*``); ``mp``, ``ms0``: the packed CRPI model and its virgin state (empty for Bouc–Wen); ``post``:
     the packed post chain (``L_*``, :func:`post_layout`).
+
+    ``mode``, ``bank[1 + steps, nsig]``: the signals before the post chain at the reset (row 0) and after
+    each internal step depend on the amplifier and hysteresis alone, not on the post chain: ``BANK_FILL``
+    runs as usual and keeps them in ``bank`` (to the last step), ``BANK_USE`` reads them from it instead
+    of running the amplifier and hysteresis again (the same numbers: a fit that moves only the post chain
+    runs each evaluation's post chain alone).
     """
     nsig = int(core[K_NSIG])
     fixed = nsig - 1
@@ -220,6 +234,24 @@ def design_run(
     ez, eq, e1 = post[L_EZ], post[L_EQ], post[L_E1]
     ring_len = delay + 2
     has_delay = delay > 0 or frac != 0.0
+    # A is stored row by row (np.nonzero's order): each row's entries are contiguous
+    rp = np.zeros(n + 1, dtype=np.int64)
+    for e in range(nnz):
+        rp[ar[e] + 1] += 1
+    for i in range(n):
+        rp[i + 1] += rp[i]
+    # with a delay, the reading after internal step g is formed from those of steps g − delay (and
+    # g − delay − 1): only the steps some taken reading looks back to form theirs (1-based, 0: the reset)
+    look = np.zeros(1 if not has_delay else int(np.sum(counts)) + 1, dtype=np.bool_)
+    if has_delay:
+        g = 0
+        for j in range(counts.shape[0]):
+            g += counts[j]
+            if need[j]:
+                if g - delay >= 1:
+                    look[g - delay] = True
+                if frac != 0.0 and g - delay - 1 >= 1:
+                    look[g - delay - 1] = True
 
     st = np.zeros((n, nsig))  # post-chain state of every signal (signals innermost: contiguous loops)
     tmp = np.zeros((n, nsig))
@@ -277,6 +309,9 @@ def design_run(
     b[fixed] = z_fix * mult
     if col_q >= 0:
         b[col_q] = 0.0
+    if mode == BANK_FILL:
+        for k in range(nsig):
+            bank[0, k] = b[k]
     for k in range(nsig):
         qk = q0 if k == q_sig else 0.0
         ok = 1.0 if k == fixed else 0.0
@@ -295,60 +330,73 @@ def design_run(
         r_at += 1
 
     # ---------------------------------------------------------------- the fine intervals
+    g_all = 0
     for j in range(counts.shape[0]):
-        if r_at >= nrows:
+        if r_at >= nrows and mode != BANK_FILL:
             break
         uj = u[j]
         qj = q[j]
         for _sub in range(counts[j]):
-            us = amp_substep(amp_p, 0, amp_s, 0, uj)
-            du = us - u_prev
-            u_prev = us
-            f_now = f_prev  # the hysteresis sees the load of the previous internal step
-            mult = 1.0 + g_load * f_now if load_on else 1.0
-            if family == 0:
-                bw_h = bouc_wen_h(bw_h, du, 1.0, beta, gamma)
-                b[0] = us * mult
-                b[1] = us * us * mult
-                b[2] = -bw_h * mult
-                if shape:
-                    bw_hb = bouc_wen_h(bw_hb, du, 1.0, beta + dbeta, gamma)
-                    bw_hg = bouc_wen_h(bw_hg, du, 1.0, beta, gamma + dgamma)
-                    b[3] = -(bw_hb - bw_h) / dbeta * mult
-                    b[4] = -(bw_hg - bw_h) / dgamma * mult
-                z_fix = 0.0
+            g_all += 1
+            if mode == BANK_USE:
+                for k in range(nsig):
+                    b[k] = bank[g_all, k]
+                f_prev = qj
             else:
-                ud = cs[HK.S_UDOT]
-                fd = cs[HK.S_FDOT]
-                HK.crpi_step(mp, cs, us, f_now, h_s)
-                z_fix = _crpi_columns(mp, cs, ud, fd, knots, mult, b)
-                if has_net:
-                    z_fix += HK._network(mp, us, f_now)
-            if rate_on:
-                rho = e_rate * rho + (1.0 - e_rate) * abs(du) * inv_h
-                y_rate = HK._play(y_rate, us, r_rate)
-                t_rate = rho * (y_rate - us) / r_rate * 1e-3
-                if col_rate >= 0:
-                    b[col_rate] = t_rate * mult
+                us = amp_substep(amp_p, 0, amp_s, 0, uj)
+                du = us - u_prev
+                u_prev = us
+                f_now = f_prev  # the hysteresis sees the load of the previous internal step
+                mult = 1.0 + g_load * f_now if load_on else 1.0
+                if family == 0:
+                    bw_h = bouc_wen_h(bw_h, du, 1.0, beta, gamma)
+                    b[0] = us * mult
+                    b[1] = us * us * mult
+                    b[2] = -bw_h * mult
+                    if shape:
+                        bw_hb = bouc_wen_h(bw_hb, du, 1.0, beta + dbeta, gamma)
+                        bw_hg = bouc_wen_h(bw_hg, du, 1.0, beta, gamma + dgamma)
+                        b[3] = -(bw_hb - bw_h) / dbeta * mult
+                        b[4] = -(bw_hg - bw_h) / dgamma * mult
+                    z_fix = 0.0
                 else:
-                    z_fix += c_rate * t_rate
-            zf = z_fix * mult
-            if load_on:
-                y_load = HK._play(y_load, f_now, r_load)
-                t_load = -(y_load - f_reset) * 1e-3
-                if col_load >= 0:
-                    b[col_load] = t_load
-                else:
-                    zf += c_load * t_load
-            b[fixed] = zf
-            if col_drift >= 0:
-                b[col_drift] = 0.0
-            if col_q >= 0:
-                b[col_q] = 0.0
-            f_prev = qj
+                    ud = cs[HK.S_UDOT]
+                    fd = cs[HK.S_FDOT]
+                    HK.crpi_step(mp, cs, us, f_now, h_s)
+                    z_fix = _crpi_columns(mp, cs, ud, fd, knots, mult, b)
+                    if has_net:
+                        z_fix += HK._network(mp, us, f_now)
+                if rate_on:
+                    rho = e_rate * rho + (1.0 - e_rate) * abs(du) * inv_h
+                    y_rate = HK._play(y_rate, us, r_rate)
+                    t_rate = rho * (y_rate - us) / r_rate * 1e-3
+                    if col_rate >= 0:
+                        b[col_rate] = t_rate * mult
+                    else:
+                        z_fix += c_rate * t_rate
+                zf = z_fix * mult
+                if load_on:
+                    y_load = HK._play(y_load, f_now, r_load)
+                    t_load = -(y_load - f_reset) * 1e-3
+                    if col_load >= 0:
+                        b[col_load] = t_load
+                    else:
+                        zf += c_load * t_load
+                b[fixed] = zf
+                if col_drift >= 0:
+                    b[col_drift] = 0.0
+                if col_q >= 0:
+                    b[col_q] = 0.0
+                f_prev = qj
+            if mode == BANK_FILL:
+                for k in range(nsig):
+                    bank[g_all, k] = b[k]
+                if r_at >= nrows:
+                    continue  # only the bank past the last row
             # post chain for every signal: the reading after the step from the state before it (the form
-            # probing gives), where a row or the delay ring needs it; then the step
-            need_y = has_delay or (_sub == counts[j] - 1 and need[j])
+            # probing gives), where a row takes it or a later taken reading looks back to it; then the step
+            taken = _sub == counts[j] - 1 and need[j]
+            need_y = look[g_all] if has_delay else taken
             if need_y:
                 for k in range(nsig):
                     yv[k] = dz * b[k]
@@ -360,6 +408,7 @@ def design_run(
                     ci = cc[i]
                     for k in range(nsig):
                         yv[k] += ci * st[i, k]
+            # row by row, each element summed in the same order as A's entries come
             for i in range(n):
                 bzi = bz[i]
                 for k in range(nsig):
@@ -368,27 +417,29 @@ def design_run(
                 tmp[i, q_sig] += bq[i] * qj
                 if col_drift >= 0:
                     tmp[i, col_drift] += bd[i]
-            for e in range(nnz):
-                a = av[e]
-                r = ar[e]
-                c = ac[e]
-                for k in range(nsig):
-                    tmp[r, k] += a * st[c, k]
+                for e in range(rp[i], rp[i + 1]):
+                    a = av[e]
+                    c = ac[e]
+                    for k in range(nsig):
+                        tmp[i, k] += a * st[c, k]
             st, tmp = tmp, st
             if has_delay:
                 idx += 1
                 if idx >= ring_len:
                     idx = 0
-                jd = idx - delay
-                if jd < 0:
-                    jd += ring_len
-                jd2 = jd - 1 if jd > 0 else ring_len - 1
-                for k in range(nsig):
-                    ring[k, idx] = yv[k]
-                    if frac == 0.0:
-                        reading[k] = ring[k, jd]
-                    else:
-                        reading[k] = (1.0 - frac) * ring[k, jd] + frac * ring[k, jd2]
+                if need_y:
+                    for k in range(nsig):
+                        ring[k, idx] = yv[k]
+                if taken:
+                    jd = idx - delay
+                    if jd < 0:
+                        jd += ring_len
+                    jd2 = jd - 1 if jd > 0 else ring_len - 1
+                    for k in range(nsig):
+                        if frac == 0.0:
+                            reading[k] = ring[k, jd]
+                        else:
+                            reading[k] = (1.0 - frac) * ring[k, jd] + frac * ring[k, jd2]
             elif need_y:
                 for k in range(nsig):
                     reading[k] = yv[k]

@@ -64,17 +64,17 @@ from rtloop.diagnose.bootstrap import (
     parameter_intervals,
     resamples,
 )
+from rtloop.diagnose.dataset import Dataset, make_dataset
 from rtloop.diagnose.derived import derived_of
 from rtloop.diagnose.fit import (
     CandidateFit,
-    Dataset,
     Scored,
     calibrate,
     fit_gain_offset,
-    make_dataset,
     refit_effects,
     score,
 )
+from rtloop.diagnose.memo import forget
 from rtloop.diagnose.noise import NoiseFloor, noise_floor
 from rtloop.diagnose.replay import Hold
 from rtloop.diagnose.split import describe, split_trace
@@ -261,6 +261,14 @@ def diagnose(traces: list[Trace], options: Options | None = None) -> Diagnosis:
     opts = options or Options()
     start = time.perf_counter()
     check_traces(traces)
+    forget()
+    try:
+        return _diagnose(traces, opts, start)
+    finally:
+        forget()  # a long-lived process (a dashboard, a campaign) need not hold this one's data
+
+
+def _diagnose(traces: list[Trace], opts: Options, start: float) -> Diagnosis:
     splits = [split_trace(tr) for tr in traces]
     twin = opts.twin if isinstance(opts.twin, Twin) else make_twin(opts.twin, traces, [s.fit for s in splits])
     data = make_dataset(traces, twin.config.internal_step_s, opts.hold)

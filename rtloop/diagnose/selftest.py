@@ -274,7 +274,8 @@ def visible_disturbance(
     residuals of the same twin calibrated on the recording without it. Calibration takes up part of it
     (a cubic of the reading: its drive-frequency part, by the gain and the loop shape), so the band a
     diagnosis can report is the band of what is left, not of the disturbance as added."""
-    from rtloop.diagnose.fit import calibrate, make_dataset, score
+    from rtloop.diagnose.dataset import make_dataset
+    from rtloop.diagnose.fit import calibrate, score
 
     clean = [Trace(tr.t_s, tr.u_v, tr.x_um - disturbance, tr.f_n, tr.source) for tr in traces]
     data = make_dataset(clean, twin.config.internal_step_s, hold)

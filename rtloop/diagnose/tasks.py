@@ -9,7 +9,9 @@ from concurrent.futures import Executor, as_completed
 from dataclasses import dataclass
 from typing import Any
 
-from rtloop.diagnose.fit import CandidateFit, Dataset, Scored, fit_effect, make_dataset, score
+from rtloop.diagnose.dataset import Dataset, make_dataset
+from rtloop.diagnose.fit import CandidateFit, Scored, fit_effect, score
+from rtloop.diagnose.memo import forget
 from rtloop.diagnose.replay import Hold
 from rtloop.diagnose.twin import Twin
 from rtloop.telemetry.tables import Trace
@@ -45,6 +47,7 @@ def dataset_of(recipe: DataRecipe) -> Dataset:
     if data is None:
         data = make_dataset(list(recipe.traces), recipe.step_s, recipe.hold)
         _DATASETS.clear()
+        forget()
         _DATASETS[key] = data
     return data
 
