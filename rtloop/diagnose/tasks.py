@@ -16,8 +16,22 @@ from rtloop.diagnose.replay import Hold
 from rtloop.diagnose.twin import Twin
 from rtloop.telemetry.tables import Trace
 
-COST_RANK = ("resonance", "load_coupling", "creep", "amplifier_lowpass", "rate_dependence", "sensor_delay")
-"""Fits that take longest on a 20 s recording (more grid points, more states in the design), first."""
+COST_RANK = (
+    "creep",
+    "amplifier_lowpass",
+    "rate_dependence",
+    "amplifier_slew",
+    "resonance",
+    "load_coupling",
+    "sensor_delay",
+    "thermal_drift",
+    "initial_state",
+)
+"""Fits that take longest on a 20 s recording, first, as measured on the self-test's pairs (issue 14's
+creep + sensor delay, seed 3000, round 1: 13.3 s for the amplifier low-pass down to 1.4 s for the initial
+state; in round 2 creep's joint fit is the longest, 27 s). Fits that move only the post chain (creep,
+resonance, drift, delay) are cheaper than their design suggests: their amplifier and hysteresis part is
+banked (:class:`rtloop.diagnose.memo.Banks`)."""
 
 
 @dataclass(frozen=True)
