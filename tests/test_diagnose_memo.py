@@ -75,8 +75,9 @@ def test_a_banked_pass_gives_the_signals_bit_for_bit(family: str, effect: str) -
     filled = ta.signals(rep, rows)
     assert BANKS.values_kept == (int(rep.counts.sum()) + 1) * ta.layout.n_sig
     assert np.array_equal(filled, first)
-    assert BANKS.lookup(rep, tb.bank_key, tb.layout.n_sig)[0] == DK.BANK_USE
+    uses = BANKS.uses
     assert np.array_equal(tb.signals(rep, rows), fresh)
+    assert BANKS.uses == uses + 1
     # another replay of the same drive is not this one: its bank is its own
     other = replay(_trace(a), a.internal_step_s)
     assert BANKS.lookup(other, ta.bank_key, ta.layout.n_sig)[0] == DK.BANK_OFF
@@ -84,11 +85,50 @@ def test_a_banked_pass_gives_the_signals_bit_for_bit(family: str, effect: str) -
     assert BANKS.values_kept == 0
 
 
+# pre-hysteresis effects the loop's own signals do not depend on: u and h₁ are banked, their columns are not
+PRE = {
+    "rate_dependence": (
+        {"half_width_um_per_kv_s": 0.15, "threshold_v": 5.0, "rate_tau_s": 3e-3},
+        {"threshold_v": 9.0},
+        {"half_width_um_per_kv_s": 0.4, "rate_tau_s": 1e-3},
+    ),
+    "load_coupling": (
+        {"gain_change_per_kn": -0.2, "compliance_um_per_kn": 5.0, "threshold_n": 8.0},
+        {"threshold_n": 3.0},
+        {"gain_change_per_kn": 0.1},
+    ),
+}
+
+
+@pytest.mark.parametrize("effect", sorted(PRE))
+def test_a_loop_bank_serves_a_fit_that_moves_the_rate_or_load_terms(effect: str) -> None:
+    base = _bench()
+    one, two, three = PRE[effect]
+    a, b, c = (with_effect(base, effect, {**one, **p}) for p in ({}, two, three))
+    rep = replay(_trace(a), a.internal_step_s)
+    rows = np.arange(0, rep.pick.size, 5)
+    ta, tb, tc = (TwinDesign(x, None, (), shape=True, load_path=True) for x in (a, b, c))
+    assert ta.hyst_key == tb.hyst_key == tc.hyst_key
+    assert len({ta.bank_key, tb.bank_key, tc.bank_key}) == 3
+    forget()
+    fresh = tc.signals(rep, rows)
+    forget()
+    ta.signals(rep, rows)
+    tb.signals(rep, rows)  # the loop asked for twice in a row: its bank is filled
+    assert BANKS.values_kept == (int(rep.counts.sum()) + 1) * DK.HYST_WIDTH
+    assert np.array_equal(tc.signals(rep, rows), fresh)
+    assert BANKS.uses == 1
+    crpi = _crpi()
+    assert TwinDesign(crpi, reference_model(crpi, Path(".")), ()).hyst_key is None
+    forget()
+
+
 def test_a_pre_hysteresis_change_is_another_bank() -> None:
     base = _bench()
     a = with_effect(base, "amplifier_lowpass", {"bandwidth_hz": 800.0, "damping_ratio": 0.7})
     b = with_effect(base, "amplifier_lowpass", {"bandwidth_hz": 900.0, "damping_ratio": 0.7})
     assert TwinDesign(a, None).bank_key != TwinDesign(b, None).bank_key
+    assert TwinDesign(a, None).hyst_key != TwinDesign(b, None).hyst_key
 
 
 def test_a_repeated_solve_is_the_same_solution_in_its_own_arrays() -> None:

@@ -345,6 +345,11 @@ def linear_bounds(lay: Layout) -> tuple[FloatArray, FloatArray]:
 
 
 # ===================================================================================== evaluation
+HYST_CORE: tuple[int, ...] = (DK.K_FAMILY, DK.K_BETA, DK.K_GAMMA, DK.K_H, DK.K_SHAPE, DK.K_DBETA)
+HYST_CORE += (DK.K_DGAMMA, DK.K_INIT, DK.K_INIT_A, DK.K_INIT_B)
+"""The core header's entries a Bouc–Wen twin's stack voltage and h₁ depend on (with the amplifier's)."""
+
+
 class TwinDesign:
     """The design kernel's inputs for one ``[plant]`` section (built once per configuration)."""
 
@@ -414,14 +419,22 @@ class TwinDesign:
         layout; not the post chain)."""
         return b"|".join(a.tobytes() for a in (self.amp_p, self.core, self.mp, self.ms0))
 
+    @property
+    def hyst_key(self) -> bytes | None:
+        """What a Bouc–Wen twin's stack voltage and h₁ depend on (the amplifier, the loop's shape and
+        memory; not the rate dependence, the load coupling or the layout); None for the CRPI family."""
+        if self.core[DK.K_FAMILY] != 0.0:
+            return None
+        return self.amp_p.tobytes() + b"|" + self.core[list(HYST_CORE)].tobytes()
+
     def signals(self, rep: Replay, samples: IntArray) -> FloatArray:
         """The signals at the recorded samples ``samples`` (increasing): rows × n_sig, the fixed signal
         last."""
         rows = np.ascontiguousarray(rep.pick[samples], dtype=np.int64)
         need = rep.needed(samples)
         out = np.zeros((rows.size, self.layout.n_sig))
-        key = self.bank_key
-        mode, bank = BANKS.lookup(rep, key, self.layout.n_sig)
+        key, hyst_key = self.bank_key, self.hyst_key
+        mode, bank = BANKS.lookup(rep, key, self.layout.n_sig, hyst_key)
         DK.design_run(
             rep.counts,
             rep.u_v,
@@ -438,7 +451,9 @@ class TwinDesign:
             bank,
         )
         if mode == DK.BANK_FILL:
-            BANKS.keep(rep, key, bank)
+            BANKS.keep(rep, mode, key, bank)
+        elif mode == DK.HYST_FILL and hyst_key is not None:
+            BANKS.keep(rep, mode, hyst_key, bank)
         return out
 
 

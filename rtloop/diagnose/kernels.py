@@ -59,6 +59,8 @@ K_LEN = 27
 
 # ------------------------------------------------------------------------------ design_run modes
 BANK_OFF, BANK_FILL, BANK_USE = 0, 1, 2
+HYST_FILL, HYST_USE = 3, 4  # Bouc–Wen: the stack voltage and h₁ (and its shape variants) alone
+HYST_WIDTH = 4  # a hysteresis bank's columns: u (V), h₁, h₁(β + δβ), h₁(γ + δγ)
 
 # ------------------------------------------------------------------------------ post-chain header
 L_N, L_NNZ, L_DELAY, L_FRAC = 0, 1, 2, 3
@@ -186,7 +188,9 @@ def design_run(
     each internal step depend on the amplifier and hysteresis alone, not on the post chain: ``BANK_FILL``
     runs as usual and keeps them in ``bank`` (to the last step), ``BANK_USE`` reads them from it instead
     of running the amplifier and hysteresis again (the same numbers: a fit that moves only the post chain
-    runs each evaluation's post chain alone).
+    runs each evaluation's post chain alone). For Bouc–Wen, ``HYST_FILL`` and ``HYST_USE`` do the same
+    with ``bank[1 + steps, HYST_WIDTH]``: the stack voltage and h₁ with its shape variants, which the rate
+    dependence and the load coupling leave alone (their columns are formed again from them).
     """
     nsig = int(core[K_NSIG])
     fixed = nsig - 1
@@ -331,8 +335,9 @@ def design_run(
 
     # ---------------------------------------------------------------- the fine intervals
     g_all = 0
+    filling = mode == BANK_FILL or mode == HYST_FILL  # a bank is filled to the last step
     for j in range(counts.shape[0]):
-        if r_at >= nrows and mode != BANK_FILL:
+        if r_at >= nrows and not filling:
             break
         uj = u[j]
         qj = q[j]
@@ -343,21 +348,30 @@ def design_run(
                     b[k] = bank[g_all, k]
                 f_prev = qj
             else:
-                us = amp_substep(amp_p, 0, amp_s, 0, uj)
+                us = bank[g_all, 0] if mode == HYST_USE else amp_substep(amp_p, 0, amp_s, 0, uj)
                 du = us - u_prev
                 u_prev = us
                 f_now = f_prev  # the hysteresis sees the load of the previous internal step
                 mult = 1.0 + g_load * f_now if load_on else 1.0
                 if family == 0:
-                    bw_h = bouc_wen_h(bw_h, du, 1.0, beta, gamma)
+                    bw_h = bank[g_all, 1] if mode == HYST_USE else bouc_wen_h(bw_h, du, 1.0, beta, gamma)
                     b[0] = us * mult
                     b[1] = us * us * mult
                     b[2] = -bw_h * mult
                     if shape:
-                        bw_hb = bouc_wen_h(bw_hb, du, 1.0, beta + dbeta, gamma)
-                        bw_hg = bouc_wen_h(bw_hg, du, 1.0, beta, gamma + dgamma)
+                        if mode == HYST_USE:
+                            bw_hb = bank[g_all, 2]
+                            bw_hg = bank[g_all, 3]
+                        else:
+                            bw_hb = bouc_wen_h(bw_hb, du, 1.0, beta + dbeta, gamma)
+                            bw_hg = bouc_wen_h(bw_hg, du, 1.0, beta, gamma + dgamma)
                         b[3] = -(bw_hb - bw_h) / dbeta * mult
                         b[4] = -(bw_hg - bw_h) / dgamma * mult
+                    if mode == HYST_FILL:
+                        bank[g_all, 0] = us
+                        bank[g_all, 1] = bw_h
+                        bank[g_all, 2] = bw_hb
+                        bank[g_all, 3] = bw_hg
                     z_fix = 0.0
                 else:
                     ud = cs[HK.S_UDOT]
@@ -391,8 +405,8 @@ def design_run(
             if mode == BANK_FILL:
                 for k in range(nsig):
                     bank[g_all, k] = b[k]
-                if r_at >= nrows:
-                    continue  # only the bank past the last row
+            if filling and r_at >= nrows:
+                continue  # only the bank past the last row
             # post chain for every signal: the reading after the step from the state before it (the form
             # probing gives), where a row takes it or a later taken reading looks back to it; then the step
             taken = _sub == counts[j] - 1 and need[j]

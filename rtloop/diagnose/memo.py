@@ -63,40 +63,65 @@ SOLVED = Solved()
 
 
 class Banks:
-    """The amplifier and hysteresis part of the design kernel's pass, kept per replay for the
-    configuration asked for twice in a row (a fit that searches a post-chain effect — creep, resonance,
-    drift, a delay — asks for the same one at every evaluation; one that moves the amplifier or the
-    hysteresis never does, and pays nothing). Each bank is the kernel's own numbers, so an answer does not
-    depend on whether it was used; at most ``MAX_VALUES`` floats are kept in all."""
+    """Parts of the design kernel's pass kept per replay, for a configuration asked for twice in a row:
+
+    - the whole amplifier and hysteresis part (``BANK_*``, the signals before the post chain), keyed by
+      everything they depend on: a fit that searches a post-chain effect (creep, resonance, drift, a
+      delay) asks for the same one at every evaluation;
+    - failing that, for Bouc–Wen, the stack voltage and h₁ (``HYST_*``), keyed by the amplifier and the
+      loop alone: a rate-dependence or load-coupling fit moves neither.
+
+    A fit that moves the amplifier or the loop asks for neither twice and pays nothing. Each bank holds the
+    kernel's own numbers, so no answer depends on whether one was used; at most ``MAX_VALUES`` floats are
+    kept in all, the oldest going first."""
 
     MAX_VALUES = 16_000_000
     EMPTY = np.zeros((0, 0))
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._kept: dict[int, tuple[Replay, bytes, FloatArray]] = {}
-        self._seen: dict[int, tuple[Replay, bytes]] = {}
+        self._kept: dict[tuple[int, str], tuple[Replay, bytes, FloatArray]] = {}
+        self._seen: dict[int, tuple[Replay, bytes, bytes | None]] = {}
+        self.uses = 0
+        """How many passes read a bank (since the last :meth:`clear`)."""
 
-    def lookup(self, rep: Replay, key: bytes, n_sig: int) -> tuple[int, FloatArray]:
-        """The kernel's mode for ``rep`` and a configuration ``key``, and the bank it uses or fills."""
-        size = (int(rep.counts.sum()) + 1) * n_sig
+    def _match(self, rep: Replay, kind: str, key: bytes | None) -> FloatArray | None:
+        kept = self._kept.get((id(rep), kind))
+        return kept[2] if key is not None and kept is not None and kept[0] is rep and kept[1] == key else None
+
+    def lookup(
+        self, rep: Replay, key: bytes, n_sig: int, hyst_key: bytes | None = None
+    ) -> tuple[int, FloatArray]:
+        """The kernel's mode for ``rep``, a configuration's ``key`` (and its Bouc–Wen ``hyst_key``), and
+        the bank it uses or fills."""
+        rows = int(rep.counts.sum()) + 1
         with self._lock:
-            kept = self._kept.get(id(rep))
-            if kept is not None and kept[0] is rep and kept[1] == key:
-                return DK.BANK_USE, kept[2]
+            full = self._match(rep, "full", key)
+            if full is not None:
+                self.uses += 1
+                return DK.BANK_USE, full
             seen = self._seen.get(id(rep))
-            self._seen[id(rep)] = (rep, key)
-            if seen is None or seen[0] is not rep or seen[1] != key or size > self.MAX_VALUES:
-                return DK.BANK_OFF, self.EMPTY
-        return DK.BANK_FILL, np.empty((int(rep.counts.sum()) + 1, n_sig))
+            self._seen[id(rep)] = (rep, key, hyst_key)
+            again = seen is not None and seen[0] is rep
+            if again and seen is not None and seen[1] == key and rows * n_sig <= self.MAX_VALUES:
+                return DK.BANK_FILL, np.empty((rows, n_sig))
+            hyst = self._match(rep, "hyst", hyst_key)
+            if hyst is not None:
+                self.uses += 1
+                return DK.HYST_USE, hyst
+            if again and seen is not None and hyst_key is not None and seen[2] == hyst_key:
+                return DK.HYST_FILL, np.empty((rows, DK.HYST_WIDTH))
+        return DK.BANK_OFF, self.EMPTY
 
-    def keep(self, rep: Replay, key: bytes, bank: FloatArray) -> None:
-        """Keep ``bank``, filled by the kernel for ``rep`` and ``key`` (the oldest go first)."""
+    def keep(self, rep: Replay, mode: int, key: bytes, bank: FloatArray) -> None:
+        """Keep ``bank``, filled by the kernel in ``mode`` for ``rep`` and ``key`` (the whole part's key for
+        ``BANK_FILL``, the loop's for ``HYST_FILL``)."""
+        slot = (id(rep), "full" if mode == DK.BANK_FILL else "hyst")
         with self._lock:
-            self._kept.pop(id(rep), None)
+            self._kept.pop(slot, None)
             while self._kept and sum(v[2].size for v in self._kept.values()) + bank.size > self.MAX_VALUES:
                 self._kept.pop(next(iter(self._kept)))
-            self._kept[id(rep)] = (rep, key, bank)
+            self._kept[slot] = (rep, key, bank)
 
     @property
     def values_kept(self) -> int:
@@ -109,6 +134,7 @@ class Banks:
         with self._lock:
             self._kept.clear()
             self._seen.clear()
+            self.uses = 0
 
 
 BANKS = Banks()
