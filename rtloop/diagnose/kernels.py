@@ -159,8 +159,8 @@ def _crpi_columns(
     return HK.deadzone_eval(bp, sg, h0) - sigma * h0 + mp[HK.P_OFFSET]
 
 
-@numba.njit(cache=True)
-def design_run(
+@numba.njit(inline="always")
+def _design_run(
     counts: IntArray,
     u: FloatArray,
     q: FloatArray,
@@ -461,3 +461,65 @@ def design_run(
             for k in range(nsig):
                 out[r_at, k] = reading[k]
             r_at += 1
+
+
+@numba.njit(cache=True)
+def design_plain(
+    counts: IntArray,
+    u: FloatArray,
+    q: FloatArray,
+    amp_p: FloatArray,
+    core: FloatArray,
+    mp: FloatArray,
+    ms0: FloatArray,
+    post: FloatArray,
+    rows: IntArray,
+    need: NDArray[np.bool_],
+    out: FloatArray,
+    bank: FloatArray,
+) -> None:
+    """:func:`_design_run` without a bank (``BANK_OFF`` as a constant: the plain pass compiles without
+    the banks' branches)."""
+    _design_run(counts, u, q, amp_p, core, mp, ms0, post, rows, need, out, BANK_OFF, bank)
+
+
+@numba.njit(cache=True)
+def design_banked(
+    counts: IntArray,
+    u: FloatArray,
+    q: FloatArray,
+    amp_p: FloatArray,
+    core: FloatArray,
+    mp: FloatArray,
+    ms0: FloatArray,
+    post: FloatArray,
+    rows: IntArray,
+    need: NDArray[np.bool_],
+    out: FloatArray,
+    mode: int,
+    bank: FloatArray,
+) -> None:
+    """:func:`_design_run` filling or reading ``bank`` (``mode``: ``BANK_FILL`` … ``HYST_USE``)."""
+    _design_run(counts, u, q, amp_p, core, mp, ms0, post, rows, need, out, mode, bank)
+
+
+def design_run(
+    counts: IntArray,
+    u: FloatArray,
+    q: FloatArray,
+    amp_p: FloatArray,
+    core: FloatArray,
+    mp: FloatArray,
+    ms0: FloatArray,
+    post: FloatArray,
+    rows: IntArray,
+    need: NDArray[np.bool_],
+    out: FloatArray,
+    mode: int,
+    bank: FloatArray,
+) -> None:
+    """The design pass (:func:`_design_run`) in ``mode``, through the entry compiled for it."""
+    if mode == BANK_OFF:
+        design_plain(counts, u, q, amp_p, core, mp, ms0, post, rows, need, out, bank)
+    else:
+        design_banked(counts, u, q, amp_p, core, mp, ms0, post, rows, need, out, mode, bank)

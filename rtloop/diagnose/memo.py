@@ -1,7 +1,8 @@
 """What a diagnosis keeps between evaluations of its twin in one process, none of which changes an
 answer: the recent solutions (:func:`rtloop.diagnose.fit.solve` keyed by everything that decides them)
-and the design kernel's banks (its amplifier and hysteresis part, :func:`rtloop.diagnose.kernels.design_run`
-with ``BANK_FILL`` and ``BANK_USE``). :func:`forget` drops both when a diagnosis starts or ends.
+and the design kernel's banks (:func:`rtloop.diagnose.kernels.design_run`'s amplifier and hysteresis
+part, ``BANK_*``, or a Bouc–Wen twin's stack voltage and h₁, ``HYST_*``). :func:`forget` drops both when
+a diagnosis starts or ends.
 """
 
 from __future__ import annotations
