@@ -177,7 +177,8 @@ def _design_run(
 ) -> None:
     """The signals' readings at the fine indices ``rows`` (increasing) into ``out[len(rows), nsig]``.
     ``need[j]``: the last internal step of fine interval j gives a reading that a row takes (see
-    :func:`needed_intervals`); readings are formed only there, unless a delay ring needs every step.
+    :func:`needed_intervals`); readings are formed only there, and with a delay at the steps those look
+    back to.
 
     ``counts``: internal steps of each fine interval; ``u`` (V), ``q`` (N): the drive and the replayed load
     held over each fine interval; ``amp_p``: the amplifier block's packed parameters; ``core``: header
