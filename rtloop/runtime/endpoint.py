@@ -147,15 +147,25 @@ def bind_unix(path: Path) -> socket.socket:
             raise BadInputError(src, str(path), "another daemon is serving this socket")
         finally:
             probe.close()
+    # bound and listening under a temporary name, then renamed: a client that sees the path appear can
+    # connect at once (between bind and listen it would be refused)
+    tmp = folder / f".{path.name}.{os.getpid()}"
+    if len(os.fsencode(str(tmp))) > 107:
+        tmp = path  # no room for a temporary name: bound in place
     s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     old_umask = os.umask(0o177)  # the socket is created 0600: never reachable by others, not even briefly
     try:
-        s.bind(str(path))
+        s.bind(str(tmp))
+        os.chmod(tmp, 0o600)
+        s.listen(BACKLOG)
+        if tmp != path:
+            os.replace(tmp, path)
     except OSError as exc:
         s.close()
+        if tmp != path:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
         raise BadInputError(src, str(path), f"cannot listen ({exc.strerror or exc})") from None
     finally:
         os.umask(old_umask)
-    os.chmod(path, 0o600)
-    s.listen(BACKLOG)
     return s
