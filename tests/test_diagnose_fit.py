@@ -131,3 +131,27 @@ def test_noise_floor_is_the_sensor_noise() -> None:
     # σ 3 nm, 16-bit steps (1.06 nm rms), the replayed load cell's noise through 1/k_s (0.9 nm)
     assert nf.floor_um == pytest.approx(np.sqrt(3e-3**2 + 1.06e-3**2 + 0.9e-3**2), rel=0.1)
     assert s.heldout_rmse_um == pytest.approx(nf.floor_um, rel=0.1)
+
+
+def test_the_polish_jacobian_is_exact_on_a_linear_residual_and_meets_the_secant_condition() -> None:
+    """The polish's Jacobian: forward differences at its start (exact for a linear residual), then
+    Broyden's update, which must reproduce the last step's change of the residual (J·Δx = Δr)."""
+    from rtloop.diagnose.fit import broyden_jacobian
+
+    rng = np.random.default_rng(7)
+    a = rng.standard_normal((40, 3))
+    b = rng.standard_normal(40)
+    jac = broyden_jacobian(lambda v: a @ v + b)
+    x0 = np.array([0.2, 0.5, 0.9999])  # the last one steps inward at the upper bound
+    np.testing.assert_allclose(jac(x0), a, rtol=0, atol=1e-8)
+
+    def curved(v: np.ndarray) -> np.ndarray:
+        return a @ v + 0.5 * (a[:, 0] * v[0] ** 2) + b
+
+    jac = broyden_jacobian(curved)
+    j0 = jac(x0)
+    x1 = x0 + np.array([0.05, -0.02, -0.1])
+    j1 = jac(x1)
+    np.testing.assert_allclose(j1 @ (x1 - x0), curved(x1) - curved(x0), rtol=1e-10, atol=1e-12)
+    assert not np.allclose(j1, j0)  # it moved towards the curvature it saw
+    np.testing.assert_allclose(jac(x1), j1)  # no step: no change

@@ -177,7 +177,7 @@ def search_unit(
     """The minimiser of the residual ``fun`` over the unit box of ``params``: a grid on the search rows,
     local searches (Brent in one dimension, bounded Nelder–Mead in more) from the best ``starts`` grid
     points that lie in different basins (more than one grid step apart), then a bounded Gauss–Newton polish
-    (trust-region reflective, finite-difference Jacobian) of the best on all fitting rows: the variable
+    (trust-region reflective, :func:`broyden_jacobian`) of the best on all fitting rows: the variable
     projection's residual is smooth near its minimum, which is steep (a fraction of a percent off in a
     bandwidth already leaves several times the noise). ``gate``: skip the polish unless the search-row
     error came down to it."""
@@ -220,9 +220,9 @@ def _polish(fun: Residual, f: Objective, x0: FloatArray) -> FloatArray:
     res = least_squares(
         resid,
         np.clip(x0, 1e-9, 1.0 - 1e-9),
+        jac=broyden_jacobian(resid),
         bounds=(0.0, 1.0),
         method="trf",
-        diff_step=1e-4,
         x_scale=0.05,
         max_nfev=8,
         xtol=1e-7,
@@ -230,6 +230,38 @@ def _polish(fun: Residual, f: Objective, x0: FloatArray) -> FloatArray:
     )
     x = np.clip(np.asarray(res.x, dtype=float), 0.0, 1.0)
     return x if f(x, False) <= f(x0, False) else x0
+
+
+def broyden_jacobian(resid: Callable[[FloatArray], FloatArray]) -> Callable[[FloatArray], FloatArray]:
+    """The Jacobian of ``resid`` (µm per unit of the box) for the polish's trust-region steps: forward
+    differences at the start (step 1e-4, inward at the upper bound), then Broyden's rank-one update at
+    each later point, J ← J + (Δr − J·Δx)·Δxᵀ/|Δx|², which meets the secant condition J·Δx = Δr. Each
+    iteration then costs one evaluation instead of one per parameter more (why: a joint polish of four
+    parameters was the diagnosis's costliest step)."""
+    st: dict[str, FloatArray] = {}
+
+    def jac(v: FloatArray) -> FloatArray:
+        v = np.asarray(v, dtype=float)
+        r = resid(v)
+        if "J" not in st:
+            J = np.empty((r.size, v.size))
+            for i in range(v.size):
+                h = 1e-4 * max(1.0, abs(v[i]))
+                if v[i] + h > 1.0:
+                    h = -h
+                w = v.copy()
+                w[i] += h
+                J[:, i] = (resid(w) - r) / (w[i] - v[i])
+        else:
+            J = st["J"]
+            dx = v - st["x"]
+            dd = float(dx @ dx)
+            if dd > 0.0:
+                J = J + np.outer(r - st["r"] - J @ dx, dx) / dd
+        st["J"], st["x"], st["r"] = J, v.copy(), r
+        return J
+
+    return jac
 
 
 def _local(f: Objective, x0: FloatArray, step: FloatArray, search: bool, k: int) -> FloatArray:
