@@ -96,7 +96,7 @@ class HardwareLimits:
 class DriverSettings(BaseModel):
     """Base of each driver's ``[driver]`` section model; ``kind`` is consumed by the registry."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", defer_build=True)
 
     timeout_s: float = 0.05
 

@@ -31,7 +31,7 @@ from sim_backends.config import HYSTERESIS_KINDS, PlantConfig
 class Section(BaseModel):
     """Base of every rig-file section: unknown keys are errors."""
 
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, defer_build=True)
 
 
 # --------------------------------------------------------------------------------------------- loop
@@ -243,7 +243,7 @@ class ControllerConfig(Section):
 class DriverSection(Section):
     """``[driver]``: ``kind`` names the driver; every other key belongs to that driver's Settings."""
 
-    model_config = ConfigDict(extra="allow")
+    model_config = ConfigDict(extra="allow", defer_build=True)
     kind: str = "sim"
 
 

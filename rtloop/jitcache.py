@@ -17,7 +17,6 @@ from __future__ import annotations
 import hashlib
 import importlib.util
 import os
-import shutil
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -28,31 +27,35 @@ STALE_S = 86400.0
 """Cache folders of other source states unused this long are removed."""
 
 
-def _sources(packages: Sequence[Path]) -> list[Path]:
-    out: list[Path] = []
+def _stamps(packages: Sequence[Path]) -> list[tuple[str, int, int]]:
+    """(path relative to the package's parent, e.g. ``sim_backends/plant.py``; mtime in ns; size) of each
+    kernel-visible source, sorted. Plain ``os.scandir``: this runs at every start (pathlib took 15 ms)."""
+    out: list[tuple[str, int, int]] = []
+
+    def walk(folder: str, rel: str) -> None:
+        with os.scandir(folder) as it:
+            for entry in it:
+                name = entry.name
+                if entry.is_dir(follow_symlinks=True):
+                    sub = f"{rel}/{name}"
+                    if name != "__pycache__" and sub not in SKIP:
+                        walk(entry.path, sub)
+                elif name.endswith(".py"):
+                    st = entry.stat()
+                    out.append((f"{rel}/{name}", st.st_mtime_ns, st.st_size))
+
     for base in packages:
-        if not base.is_dir():
-            continue
-        for dirpath, dirnames, filenames in os.walk(base):
-            rel = Path(dirpath).relative_to(base.parent).as_posix()
-            dirnames[:] = [d for d in dirnames if d != "__pycache__" and f"{rel}/{d}" not in SKIP]
-            out += [Path(dirpath) / f for f in filenames if f.endswith(".py")]
+        if base.is_dir():
+            walk(str(base), base.name)
     return sorted(out)
 
 
 def fingerprint(packages: Sequence[Path]) -> str:
     """A digest of the stamps of the kernel-visible sources in the package folders ``packages``."""
     h = hashlib.blake2b(digest_size=8)
-    for p in _sources(packages):
-        st = p.stat()
-        rel = p.relative_to(_owner(p, packages)).as_posix()  # e.g. sim_backends/plant.py
-        h.update(f"{rel}\0{st.st_mtime_ns}\0{st.st_size}\n".encode())
+    for rel, mtime_ns, size in _stamps(packages):
+        h.update(f"{rel}\0{mtime_ns}\0{size}\n".encode())
     return h.hexdigest()
-
-
-def _owner(p: Path, packages: Sequence[Path]) -> Path:
-    """The folder holding the package ``p`` belongs to."""
-    return next(base.parent for base in packages if p.is_relative_to(base))
 
 
 def cache_dir(packages: Sequence[Path], base: Path) -> Path:
@@ -72,6 +75,8 @@ def package_dirs() -> list[Path]:
 
 
 def _prune(current: Path) -> None:
+    import shutil  # rarely needed: not on every start
+
     now = time.time()
     for other in current.parent.iterdir():
         try:

@@ -112,15 +112,19 @@ class Amplifier(Block):
         lowpass: AmplifierLowpassParams,
         slew: AmplifierSlewParams,
         internal_step_s: float,
+        *,
+        at_rest: bool = True,
     ) -> None:
         self.base, self.lowpass, self.slew = base, lowpass, slew
         self._start(internal_step_s)
-        self.reset()
+        if at_rest:
+            self.reset()
 
     @classmethod
-    def from_config(cls, config: PlantConfig) -> Amplifier:
-        """The amplifier of a ``[plant]`` section."""
-        return cls(config.amplifier, config.amplifier_lowpass, config.amplifier_slew, config.internal_step_s)
+    def from_config(cls, config: PlantConfig, *, at_rest: bool = True) -> Amplifier:
+        """The amplifier of a ``[plant]`` section (``at_rest``: see :class:`~sim_backends.discrete.Block`)."""
+        c = config
+        return cls(c.amplifier, c.amplifier_lowpass, c.amplifier_slew, c.internal_step_s, at_rest=at_rest)
 
     @property
     def range_v(self) -> tuple[float, float]:

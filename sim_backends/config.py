@@ -35,7 +35,7 @@ from rtloop.signals.config import ConstantV, VoltageSpec
 class _Params(BaseModel):
     """Base of every plant sub-section: unknown keys are errors, assignments are validated."""
 
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, defer_build=True)
 
 
 class EffectParams(_Params):
@@ -341,7 +341,7 @@ class PlantConfig(BaseModel):
     ``configs/sim.toml`` describes a realistic bench.
     """
 
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, defer_build=True)
 
     seed: int = Field(0, ge=0, description="seed of every noise source in the plant")
     internal_step_s: float = Field(

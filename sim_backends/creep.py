@@ -88,16 +88,20 @@ class Creep(Block):
     NP = NP
     NS = NS
 
-    def __init__(self, creep: CreepParams, drift: ThermalDriftParams, internal_step_s: float) -> None:
+    def __init__(
+        self, creep: CreepParams, drift: ThermalDriftParams, internal_step_s: float, *, at_rest: bool = True
+    ) -> None:
         self.creep, self.drift = creep, drift
         self._start(internal_step_s)
         self._zc = 0.0
-        self.reset()
+        if at_rest:
+            self.reset()
 
     @classmethod
-    def from_config(cls, config: PlantConfig) -> Creep:
-        """The creep block of a ``[plant]`` section."""
-        return cls(config.creep, config.thermal_drift, config.internal_step_s)
+    def from_config(cls, config: PlantConfig, *, at_rest: bool = True) -> Creep:
+        """The creep block of a ``[plant]`` section (``at_rest``: see
+        :class:`~sim_backends.discrete.Block`)."""
+        return cls(config.creep, config.thermal_drift, config.internal_step_s, at_rest=at_rest)
 
     def taus_s(self) -> FloatArray:
         """The modes' time constants τ_i (s), log-spaced from tau_min_s to tau_max_s."""

@@ -102,7 +102,9 @@ class SubStepClock:
 class Block(ABC):
     """Base of the plant's blocks: parameters packed into a flat array (for the fused kernel, at an
     offset; for the block on its own, in its own arrays at offset 0) and the sub-step clock of its own
-    streaming ``step``."""
+    streaming ``step``. A block is made at rest (its ``reset``); ``at_rest=False`` leaves its own state
+    unset, for the plant, which packs the parameters and resets the state in its fused kernel (each
+    block's reset is a kernel to load: five loads, 35 ms of a warm start)."""
 
     NP: ClassVar[int]
     NS: ClassVar[int]

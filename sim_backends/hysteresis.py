@@ -241,6 +241,8 @@ class Hysteresis(Block):
         internal_step_s: float,
         base_dir: Path | None = None,
         initial: InitialStateParams | None = None,
+        *,
+        at_rest: bool = True,
     ) -> None:
         self.family, self.rate, self.load = family, rate, load
         self.initial = initial if initial is not None else InitialStateParams()
@@ -250,11 +252,15 @@ class Hysteresis(Block):
         self.crpi_params, cs = self.model.pack() if self.model is not None else (np.zeros(0), np.zeros(0))
         self._cs = cs
         self._start(internal_step_s)
-        self.reset()
+        if at_rest:
+            self.reset()
 
     @classmethod
-    def from_config(cls, config: PlantConfig, base_dir: Path | None = None) -> Hysteresis:
-        """The hysteresis block of a ``[plant]`` section (model files relative to ``base_dir``)."""
+    def from_config(
+        cls, config: PlantConfig, base_dir: Path | None = None, *, at_rest: bool = True
+    ) -> Hysteresis:
+        """The hysteresis block of a ``[plant]`` section (model files relative to ``base_dir``; ``at_rest``:
+        see :class:`~sim_backends.discrete.Block`)."""
         return cls(
             config.hysteresis,
             config.rate_dependence,
@@ -262,6 +268,7 @@ class Hysteresis(Block):
             config.internal_step_s,
             base_dir,
             config.initial_state,
+            at_rest=at_rest,
         )
 
     def crpi_state(self) -> FloatArray:

@@ -110,15 +110,19 @@ class Mechanics(Block):
         resonance: ResonanceParams,
         load_actuator: LoadActuatorParams,
         internal_step_s: float,
+        *,
+        at_rest: bool = True,
     ) -> None:
         self.base, self.resonance, self.load_actuator = base, resonance, load_actuator
         self._start(internal_step_s)
-        self.reset()
+        if at_rest:
+            self.reset()
 
     @classmethod
-    def from_config(cls, config: PlantConfig) -> Mechanics:
-        """The mechanics of a ``[plant]`` section."""
-        return cls(config.mechanics, config.resonance, config.load_actuator, config.internal_step_s)
+    def from_config(cls, config: PlantConfig, *, at_rest: bool = True) -> Mechanics:
+        """The mechanics of a ``[plant]`` section (``at_rest``: see :class:`~sim_backends.discrete.Block`)."""
+        c = config
+        return cls(c.mechanics, c.resonance, c.load_actuator, c.internal_step_s, at_rest=at_rest)
 
     @property
     def mass_kg(self) -> float:

@@ -163,11 +163,12 @@ class Plant:
         self.base_dir = Path.cwd() if base_dir is None else Path(base_dir)
         self.seed = config.seed if seed is None else int(seed)
         h = config.internal_step_s
-        self.amplifier = amp.Amplifier.from_config(config)
-        self.hysteresis = hys.Hysteresis.from_config(config, self.base_dir)
-        self.creep = crp.Creep.from_config(config)
-        self.mechanics = mec.Mechanics.from_config(config)
-        self.sensor = sen.Sensor.from_config(config, self.seed)
+        # parameters only: plant_reset below brings the fused state to rest
+        self.amplifier = amp.Amplifier.from_config(config, at_rest=False)
+        self.hysteresis = hys.Hysteresis.from_config(config, self.base_dir, at_rest=False)
+        self.creep = crp.Creep.from_config(config, at_rest=False)
+        self.mechanics = mec.Mechanics.from_config(config, at_rest=False)
+        self.sensor = sen.Sensor.from_config(config, self.seed, at_rest=False)
         la = config.load_actuator
         self._load_wave = la.signal.build() if la.enabled else None
         self._q_per_v = la.k_l_n_per_um * la.gain_um_per_v  # q = k_l · x_l = k_l · gain · u_l (N/V)

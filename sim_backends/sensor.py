@@ -182,6 +182,8 @@ class Sensor(Block):
         has_load_cell: bool,
         internal_step_s: float,
         seed: int = 0,
+        *,
+        at_rest: bool = True,
     ) -> None:
         self.base, self.delay, self.gain_offset = base, delay, gain_offset
         self.has_load_cell = bool(has_load_cell)
@@ -190,11 +192,13 @@ class Sensor(Block):
         self._noise = NoiseBuffer(seed)
         self._buf = np.zeros(self._noise.n)
         self._k = 0
-        self.reset()
+        if at_rest:
+            self.reset()
 
     @classmethod
-    def from_config(cls, config: PlantConfig, seed: int | None = None) -> Sensor:
-        """The sensors of a ``[plant]`` section (a load cell with the load actuator)."""
+    def from_config(cls, config: PlantConfig, seed: int | None = None, *, at_rest: bool = True) -> Sensor:
+        """The sensors of a ``[plant]`` section (a load cell with the load actuator; ``at_rest``: see
+        :class:`~sim_backends.discrete.Block`)."""
         return cls(
             config.sensor,
             config.sensor_delay,
@@ -202,6 +206,7 @@ class Sensor(Block):
             config.has_load_sensor,
             config.internal_step_s,
             config.seed if seed is None else seed,
+            at_rest=at_rest,
         )
 
     @property

@@ -81,12 +81,14 @@ class _EarlyStop:
 
 
 def skip_numba_blas_probe() -> None:
-    """numba's first compile or cache load imports ``numba.np.arraymath``, whose ``_check_blas`` imports
+    """numba's first compile imports ``numba.np.arraymath``, whose ``_check_blas`` imports
     ``scipy.linalg`` (and, through scipy's array-API shim, ``numpy.f2py``) to learn whether BLAS is there:
-    0.2-0.5 s of a warm start, for a BLAS no kernel of a run uses. Import arraymath with that probe
-    answered "yes" (scipy is a dependency: it is true); a kernel that does use BLAS still imports it when
-    it compiles (``numba.np.linalg.ensure_blas`` is put back at once). Does nothing on a numba without
-    these internals, or once arraymath is imported."""
+    0.2-0.5 s, for a BLAS no kernel of a run uses. Import arraymath with that probe answered "yes" (scipy
+    is a dependency: it is true); a kernel that does use BLAS still imports it when it compiles
+    (``numba.np.linalg.ensure_blas`` is put back at once). Only for a run that compiles: a load from the
+    cache under :func:`lean_cache_loads` imports neither arraymath nor the probe, and importing them costs
+    a warm start 0.1-0.2 s. Does nothing on a numba without these internals, or once arraymath is
+    imported."""
     if "numba.np.arraymath" in sys.modules:
         return
     try:
@@ -207,6 +209,8 @@ def _prepare(rig: Rig, stop: StopRequest, stream: TextIO | None, live: bool) -> 
             done.set()
 
     t0 = time.monotonic()
+    if cold:
+        skip_numba_blas_probe()
     if cold and stream is not None:
         stream.write(
             f"rtloop: compiling kernels (first run only, about {COLD_COMPILE_S} s, longer on a busy "
@@ -252,7 +256,6 @@ def run_rig(
     stream = None if quiet else sys.stderr
     live = control is not None and control.kind != "off"
     with contextlib.nullcontext() if quiet else stop_on_signals(early):
-        skip_numba_blas_probe()
         lean_cache_loads()
         from rtloop.runtime.daemon import Daemon  # after the rig file is known good: numba
         from rtloop.runtime.loop import StopRequest
@@ -260,7 +263,13 @@ def run_rig(
         stop = StopRequest()
         early.hand_to(stop)
         # quiet runs (tune, bench workers) run many times in one process: the kernels are compiled by then
-        controllers = _controllers(rig, live) if quiet else _prepare(rig, stop, stream, live)
+        controllers: dict[str, Controller] | None
+        if quiet:
+            if not kernels_cached():
+                skip_numba_blas_probe()
+            controllers = _controllers(rig, live)
+        else:
+            controllers = _prepare(rig, stop, stream, live)
         clock = build_clock(rig)
         driver = build_driver(rig, clock)
         return Daemon(

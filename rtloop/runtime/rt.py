@@ -94,7 +94,9 @@ class RealtimeSettings:
             self._apply_mlockall()
         if self.gc_freeze:
             was_enabled = gc.isenabled()
-            gc.collect()
+            # the young generations only: a full collection walks every object numba and pydantic made
+            # (30 ms of a 1 s run's start-up); what garbage the oldest holds stays frozen till the end
+            gc.collect(1)
             gc.freeze()
             gc.disable()
             self.applied["gc"] = "frozen"

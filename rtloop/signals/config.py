@@ -46,7 +46,9 @@ KINDS = ("constant", "sine", "triangle", "multisine", "chirp", "tv_sine", "steps
 _UNIT_FIELDS = frozenset({"amplitude", "amplitudes", "offset", "levels", "initial"})
 """Fields whose values carry the waveform's unit, and whose keys carry it as a suffix."""
 
-_CONFIG = ConfigDict(extra="forbid", validate_assignment=True, populate_by_name=True, serialize_by_alias=True)
+_CONFIG = ConfigDict(
+    extra="forbid", validate_assignment=True, populate_by_name=True, serialize_by_alias=True, defer_build=True
+)
 _UNIT_NAME = {"um": "µm", "v": "V"}
 
 
