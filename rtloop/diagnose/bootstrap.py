@@ -20,7 +20,7 @@ instead of a cubic spline through the recorded drive and load would cause, which
 error and the same in every chunk (drive-locked). Derived quantities (the slew rate, the remanence) follow
 each step to first order.
 
-What it closed: the gap closed (:func:`rtloop.diagnose.run.gap_closed`) recomputed from the same resamples
+What it closed: the gap closed (:func:`rtloop.diagnose.chain.gap_closed`) recomputed from the same resamples
 of the chunk MSEs before and after the effect.
 """
 

@@ -30,8 +30,9 @@
      floor as the structural gap must be: however small a share of the first effect's it is), each
      candidate fitted *jointly* with the effects chosen so far (theirs refitted with its own,
      :func:`rtloop.diagnose.fit.fit_effect`), and added when it closes a significant share of what remains,
-     judged by the same rule and penalty against the twin with the effects chosen so far. The chosen
-     effects are reported in order, each with what it closed.
+     judged by the same rule and penalty against the twin with the effects chosen so far. Before the
+     next round its joint fit is completed; an effect that, so completed, no longer passes the rule is
+     dropped again. The chosen effects are reported in order, each with what it closed.
 
    An effect the data cannot reveal is reported as not identifiable: one needing a column the data lacks
    (``load_coupling`` without ``f_n``), and one a calibrated twin absorbs exactly
@@ -54,7 +55,6 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.stats import wilcoxon
 
 from rtloop.diagnose.bootstrap import (
     LEVEL,
@@ -64,21 +64,32 @@ from rtloop.diagnose.bootstrap import (
     parameter_intervals,
     resamples,
 )
+from rtloop.diagnose.chain import (
+    MAX_EFFECTS,
+    MIN_CLOSED_PCT,
+    MIN_EXCESS,
+    P_MAX,
+    PENALTY_PCT,
+    Candidate,
+    chain,
+    gap_above_floor,
+    gap_closed,
+    paired_p,
+    unit_of,
+)
 from rtloop.diagnose.dataset import Dataset, make_dataset
 from rtloop.diagnose.derived import derived_of
 from rtloop.diagnose.fit import (
-    CandidateFit,
     Scored,
     calibrate,
     fit_gain_offset,
-    refit_effects,
     score,
 )
 from rtloop.diagnose.memo import forget
 from rtloop.diagnose.noise import NoiseFloor, noise_floor
 from rtloop.diagnose.replay import Hold
 from rtloop.diagnose.split import describe, split_trace
-from rtloop.diagnose.tasks import DataRecipe, candidate_round
+from rtloop.diagnose.tasks import DataRecipe
 from rtloop.diagnose.twin import Twin, make_twin, replay_zero_um
 from rtloop.diagnose.unexplained import (
     COHERENT_MIN,
@@ -98,12 +109,7 @@ from sim_backends.effects import EFFECTS
 
 FloatArray = NDArray[np.float64]
 
-MIN_EXCESS = 0.2
-MIN_CLOSED_PCT = 20.0
-P_MAX = 1e-3
-PENALTY_PCT = 2.0
 PARAMETRIC_CLOSED_PCT = 80.0
-MAX_EFFECTS = 3
 UNEXPLAINED_LARGE_PCT = 5.0
 EXPLAINED_MIN_PCT = 75.0
 MIN_SAMPLES = 400
@@ -122,7 +128,8 @@ DEFINITIONS = {
     "explained": f"the chosen effects together close >= {EXPLAINED_MIN_PCT:g} % of the gap, else none is "
     "named",
     "chaining": "a further effect is tried while the remaining gap is significant, fitted jointly with the "
-    "effects chosen so far, and accepted when it is significant against what remains",
+    "effects chosen so far, and accepted when it is significant against what remains; dropped again when, "
+    "its joint fit completed before the next round, it no longer is",
     "unexplained_pct": "100 - shrink_pct: the share of the gap above the noise floor the chosen effects "
     "leave (0 when there is no significant structural gap and nothing is named: nothing to explain); "
     f"from {UNEXPLAINED_LARGE_PCT:g} % on, when the remainder is significant, unexplained_band_hz is "
@@ -150,77 +157,6 @@ class Options:
     progress: bool = True
     workers: int = 1
     executor: Executor | None = None
-
-
-@dataclass
-class Candidate:
-    """A fitted and scored candidate."""
-
-    fit: CandidateFit
-    scored: Scored
-    gap_closed_pct: float
-    p_value: float
-    round: int
-
-    @property
-    def penalised_pct(self) -> float:
-        """Gap closed minus the parameter penalty."""
-        return self.gap_closed_pct - PENALTY_PCT * self.fit.n_params
-
-    @property
-    def significant(self) -> bool:
-        """See :data:`DEFINITIONS`."""
-        return self.gap_closed_pct >= MIN_CLOSED_PCT and self.p_value < P_MAX
-
-    def as_dict(self) -> dict[str, Any]:
-        """The JSON form (``params`` in the units their names carry)."""
-        return {
-            "effect": self.fit.effect,
-            "heldout_rmse_um": self.scored.heldout_rmse_um,
-            "gap_closed_pct": self.gap_closed_pct,
-            "params": self.fit.params,
-            "units": {k: unit_of(self.fit.effect, k) for k in self.fit.params},
-            "derived": self.fit.derived,
-            "n_params": self.fit.n_params,
-            "penalised_pct": self.penalised_pct,
-            "p_value": self.p_value,
-            "significant": self.significant,
-            "round": self.round,
-            "against": self.fit.basis,
-        }
-
-
-def unit_of(effect_name: str, field_name: str) -> str:
-    """The unit of an effect parameter, from its description's last parenthesis ('' when unitless)."""
-    desc = EFFECTS[effect_name].params.model_fields[field_name].description or ""
-    if desc.endswith(")") and "(" in desc:
-        depth, i = 0, len(desc) - 1
-        while i >= 0:
-            depth += desc[i] == ")"
-            depth -= desc[i] == "("
-            if depth == 0:
-                return desc[i + 1 : -1]
-            i -= 1
-    return ""
-
-
-def _gap(before: float, floor_mse: float) -> float:
-    """The gap above the noise floor the shares are of (µm²): at least ``MIN_EXCESS``·floor²."""
-    return max(before - floor_mse, MIN_EXCESS * floor_mse, 1e-300)
-
-
-def gap_closed(before: float, after: float, floor_mse: float) -> float:
-    """(before − after) / (before − floor²) · 100, MSEs in µm²; the gap is taken as at least
-    ``MIN_EXCESS``·floor² (the significance margin), so a twin already at its floor gives finite shares."""
-    return 100.0 * (before - after) / _gap(before, floor_mse)
-
-
-def paired_p(before: Scored, after: Scored) -> float:
-    """One-sided Wilcoxon signed-rank p-value that ``after`` has lower held-out chunk MSEs."""
-    d = before.chunk_mse - after.chunk_mse
-    if d.size < 5 or not np.any(d != 0):
-        return 1.0
-    return float(wilcoxon(d, alternative="greater").pvalue)
 
 
 def check_traces(traces: list[Trace]) -> None:
@@ -310,52 +246,16 @@ def _diagnose(traces: list[Trace], opts: Options, start: float) -> Diagnosis:
     data.floor_mse = f2
     structural_gap = s1.heldout_mse > (1.0 + MIN_EXCESS) * f2
 
-    candidates: list[Candidate] = []
-    chosen: list[Candidate] = []
-    base, base_score = cal, s1
     pool = list(structural)
     own_pool = opts.executor is None and opts.workers > 1 and len(pool) > 1
     workers: Executor | None = ProcessPoolExecutor(max_workers=opts.workers) if own_pool else opts.executor
-    for rnd in range(1, max(1, opts.max_effects) + 1):
-        if not pool:
-            break
-        if rnd > 1 and not base_score.heldout_mse > (1.0 + MIN_EXCESS) * f2:
-            break
-        if rnd > 1:
-            bar.total = (bar.total or 0) + len(pool)
-            # complete the chosen effects' joint fit first: a candidate must not be credited with it
-            last = chosen[-1]
-            tw, sse = refit_effects(base, [c.fit.effect for c in chosen], data)
-            if sse < last.fit.sse:
-                prev = chosen[-2].scored if len(chosen) > 1 else s1
-                last.fit.twin, last.fit.sse = tw, sse
-                last.fit.derived = derived_of(last.fit.effect, tw)
-                last.scored = score(tw, data)
-                last.gap_closed_pct = gap_closed(prev.heldout_mse, last.scored.heldout_mse, f2)
-                last.p_value = paired_p(prev, last.scored)
-                base, base_score = tw, last.scored
-                if not base_score.heldout_mse > (1.0 + MIN_EXCESS) * f2:
-                    break
-        refit = [c.fit.effect for c in chosen]
-        round_c = [
-            Candidate(
-                cf, sc, gap_closed(base_score.heldout_mse, sc.heldout_mse, f2), paired_p(base_score, sc), rnd
-            )
-            for cf, sc in candidate_round(pool, base, data, workers, bar, recipe, refit)
-        ]
-        candidates += round_c
-        good = [c for c in round_c if c.significant] if (structural_gap or rnd > 1) else []
-        if not good:
-            break
-        best = max(good, key=lambda c: c.penalised_pct)
-        rival = max(good, key=lambda c: c.gap_closed_pct)
-        if rival is not best and paired_p(best.scored, rival.scored) < P_MAX:
-            best = rival  # the penalty decides only between what the held-out data cannot tell apart
-        chosen.append(best)
-        base, base_score = best.fit.twin, best.scored
-        pool = [n for n in pool if n != best.fit.effect]
-    if own_pool and workers is not None:
-        workers.shutdown()
+    try:
+        chosen, candidates = chain(
+            pool, cal, s1, data, f2, structural_gap, opts.max_effects, workers, bar, recipe
+        )
+    finally:
+        if own_pool and workers is not None:
+            workers.shutdown()
 
     param_c: list[Candidate] = []
     for _ in parametric:  # sensor_gain_offset, the one effect calibration absorbs
@@ -482,7 +382,7 @@ def _steps(
                 # of the whole gap (the steps' shares add up to the shrink) and of what remained before it
                 "closed_pct": 100.0
                 * (prev.heldout_mse - c.scored.heldout_mse)
-                / _gap(before.heldout_mse, f2),
+                / gap_above_floor(before.heldout_mse, f2),
                 "closed_interval_pct": list(closed_interval(prev, c.scored, f2, weights, MIN_EXCESS)),
                 "closed_of_remaining_pct": c.gap_closed_pct,
                 "p_value": c.p_value,

@@ -2,7 +2,7 @@
 frequencies, and whether it is coherent with the drive.
 
 - *share*: (MSE_after − floor²) / (MSE_before − floor²) · 100 on the held-out part, the gap taken as at least
-  ``MIN_EXCESS``·floor² as for the gap closed (:func:`rtloop.diagnose.run.gap_closed`);
+  ``MIN_EXCESS``·floor² as for the gap closed (:func:`rtloop.diagnose.chain.gap_closed`);
 - *band*: the residual's energy spectrum over the held-out blocks (each block less its mean, Hann-windowed
   and rescaled to keep its energy; the block means are the 0 Hz bin) less the white noise at the floor;
   the band is the narrowest run of frequency bins (1/block apart) holding ``BAND_SHARE`` of that excess;
