@@ -193,12 +193,14 @@ def warm_kernels(rig: Rig, scratch_run: bool = True, live: bool = False) -> dict
     return controllers
 
 
-def _prepare(rig: Rig, stop: StopRequest, stream: TextIO | None, live: bool) -> dict[str, Controller] | None:
-    """:func:`warm_kernels` in a helper thread while this one watches for a stop; the controllers, or
-    None when a stop came first (the helper is then abandoned)."""
+def _prepare(
+    rig: Rig, stop: StopRequest, stream: TextIO | None, live: bool, cold: bool
+) -> dict[str, Controller] | None:
+    """:func:`warm_kernels` in a helper thread while this one watches for a stop (``cold``: numba's cache
+    lacks the run's kernels); the controllers, or None when a stop came first (the helper is then
+    abandoned)."""
     result: list[Any] = []
     done = threading.Event()
-    cold = not kernels_cached()
 
     def work() -> None:
         try:
@@ -209,8 +211,6 @@ def _prepare(rig: Rig, stop: StopRequest, stream: TextIO | None, live: bool) -> 
             done.set()
 
     t0 = time.monotonic()
-    if cold:
-        skip_numba_blas_probe()
     if cold and stream is not None:
         stream.write(
             f"rtloop: compiling kernels (first run only, about {COLD_COMPILE_S} s, longer on a busy "
@@ -262,14 +262,11 @@ def run_rig(
 
         stop = StopRequest()
         early.hand_to(stop)
+        cold = not kernels_cached()
+        if cold:
+            skip_numba_blas_probe()
         # quiet runs (tune, bench workers) run many times in one process: the kernels are compiled by then
-        controllers: dict[str, Controller] | None
-        if quiet:
-            if not kernels_cached():
-                skip_numba_blas_probe()
-            controllers = _controllers(rig, live)
-        else:
-            controllers = _prepare(rig, stop, stream, live)
+        controllers = _controllers(rig, live) if quiet else _prepare(rig, stop, stream, live, cold)
         clock = build_clock(rig)
         driver = build_driver(rig, clock)
         return Daemon(
