@@ -136,7 +136,7 @@ def test_noise_floor_is_the_sensor_noise() -> None:
 def test_the_polish_jacobian_is_exact_on_a_linear_residual_and_meets_the_secant_condition() -> None:
     """The polish's Jacobian: forward differences at its start (exact for a linear residual), then
     Broyden's update, which must reproduce the last step's change of the residual (J·Δx = Δr)."""
-    from rtloop.diagnose.fit import broyden_jacobian
+    from rtloop.diagnose.search import broyden_jacobian
 
     rng = np.random.default_rng(7)
     a = rng.standard_normal((40, 3))
@@ -155,3 +155,23 @@ def test_the_polish_jacobian_is_exact_on_a_linear_residual_and_meets_the_secant_
     np.testing.assert_allclose(j1 @ (x1 - x0), curved(x1) - curved(x0), rtol=1e-10, atol=1e-12)
     assert not np.allclose(j1, j0)  # it moved towards the curvature it saw
     np.testing.assert_allclose(jac(x1), j1)  # no step: no change
+
+
+def test_a_search_that_passed_its_gate_says_so_after_a_polish_that_left_the_search_rows_minimum() -> None:
+    """The search rows (early samples) and the polish's fitting rows may disagree on where a parameter
+    lies (amplifier slew + sensor delay: the held slew is off, so the steps want a shorter delay). Whether
+    the candidate is worth the joint polish is judged where the search ended; judged at the polished point
+    (as before), the search rows' error there is over the gate, and the joint fit was skipped."""
+    from rtloop.diagnose.search import search_unit
+    from sim_backends.effects import FitParam
+
+    def fun(v: np.ndarray, search: bool) -> np.ndarray:
+        return np.array([10.0 * (v[0] - (0.3 if search else 0.62)), 0.1])  # at least 0.01 µm²
+
+    x, passed = search_unit(fun, [FitParam("p", 0.0, 1.0)], gate=1.0)
+    assert passed
+    assert float(fun(x, True) @ fun(x, True)) > 1.0  # over the gate on the search rows where it ended
+    assert x[0] == pytest.approx(0.62, abs=1e-3)  # the polish went to the fitting rows' minimum
+    x, passed = search_unit(fun, [FitParam("p", 0.0, 1.0)], gate=1e-3)
+    assert not passed  # a gate under the search rows' least error: not passed, and no polish
+    assert x[0] == pytest.approx(0.3, abs=2e-2)

@@ -19,19 +19,19 @@ calibration alone partly absorbed by bending the loop gets the loop back.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import ValidationError
-from scipy.optimize import least_squares, minimize, minimize_scalar
 
 from rtloop.diagnose.dataset import Dataset
 from rtloop.diagnose.derived import derived_of
 from rtloop.diagnose.design import Layout, TwinDesign, config_of, linear_bounds, model_of
 from rtloop.diagnose.memo import SOLVED
+from rtloop.diagnose.search import Residual, polish, search_unit, sse_of
 from rtloop.diagnose.twin import Twin
 from rtloop.identify.lsq import bounded_lsq
 from sim_backends.config import BoucWenParams, PlantConfig
@@ -141,159 +141,6 @@ def fitted_twin(base: Twin, config: PlantConfig, sol: Solution) -> Twin:
     cfg = config_of(config, lay, sol.theta)
     model = model_of(lay, sol.theta[: lay.n_core]) if lay.model is not None else None
     return base.with_config(cfg, float(sol.theta[-1]), model)
-
-
-# ===================================================================================== searching
-Residual = Callable[[FloatArray, bool], FloatArray | None]
-"""The fitting-row residual vector at a point of the unit box (None where the parameters are invalid)."""
-Objective = Callable[[FloatArray, bool], float]
-
-
-def _sse_of(fun: Residual) -> Objective:
-    memo: dict[tuple[bool, tuple[float, ...]], float] = {}
-
-    def f(v: FloatArray, search: bool) -> float:
-        key = (search, tuple(round(float(x), 9) for x in v))
-        if key not in memo:
-            r = fun(np.clip(np.asarray(v, dtype=float), 0.0, 1.0), search)
-            memo[key] = float(r @ r) if r is not None else math.inf
-        return memo[key]
-
-    return f
-
-
-def grid_points(p: FitParam) -> int:
-    """Grid points along a parameter's unit axis: 5 on a linear scale, about two per decade on a log scale
-    (at least 5, at most 9): minima along wide log axes are narrow."""
-    if not p.log:
-        return 5
-    decades = math.log10(p.hi / p.lo)
-    return int(min(9, max(5, round(2.0 * decades) + 1)))
-
-
-def search_unit(
-    fun: Residual, params: Sequence[FitParam], starts: int = 3, gate: float | None = None
-) -> FloatArray:
-    """The minimiser of the residual ``fun`` over the unit box of ``params``: a grid on the search rows,
-    local searches (Brent in one dimension, bounded Nelder–Mead in more) from the best ``starts`` grid
-    points that lie in different basins (more than one grid step apart), then a bounded Gauss–Newton polish
-    (trust-region reflective, :func:`broyden_jacobian`) of the best on all fitting rows: the variable
-    projection's residual is smooth near its minimum, which is steep (a fraction of a percent off in a
-    bandwidth already leaves several times the noise). ``gate``: skip the polish unless the search-row
-    error came down to it."""
-    k = len(params)
-    if k == 0:
-        return np.zeros(0)
-    f = _sse_of(fun)
-    sizes = [grid_points(p) for p in params] if k < 3 else [3] * k
-    axes = [np.linspace(0.0, 1.0, n) for n in sizes]
-    grid = np.array(np.meshgrid(*axes, indexing="ij")).reshape(k, -1).T
-    vals = np.array([f(g, True) for g in grid])
-    steps = np.array([1.0 / (n - 1) for n in sizes])
-    chosen: list[FloatArray] = []
-    for i in np.argsort(vals):
-        if not math.isfinite(vals[i]):
-            break
-        if all(np.max(np.abs(grid[i] - c) / steps) > 1.5 for c in chosen):
-            chosen.append(grid[i])
-        if len(chosen) >= starts:
-            break
-    if not chosen:
-        return grid[0]
-    local = [_local(f, c, 0.5 * steps, True, k) for c in chosen]
-    best = min(local, key=lambda x: f(x, True))
-    if gate is not None and not f(best, True) <= gate:
-        return best  # a candidate that explains little on the search rows is not worth the polish
-    return _polish(fun, f, best)
-
-
-def _polish(fun: Residual, f: Objective, x0: FloatArray) -> FloatArray:
-    """Bounded Gauss–Newton on the full fitting rows from ``x0``; ``x0`` again when it does not help."""
-    r0 = fun(x0, False)
-    if r0 is None:
-        return x0
-
-    def resid(v: FloatArray) -> FloatArray:
-        r = fun(np.clip(v, 0.0, 1.0), False)
-        return r if r is not None else 1e3 * np.abs(r0) + 1.0
-
-    res = least_squares(
-        resid,
-        np.clip(x0, 1e-9, 1.0 - 1e-9),
-        jac=broyden_jacobian(resid),
-        bounds=(0.0, 1.0),
-        method="trf",
-        x_scale=0.05,
-        max_nfev=8,
-        xtol=1e-7,
-        ftol=1e-10,
-    )
-    x = np.clip(np.asarray(res.x, dtype=float), 0.0, 1.0)
-    return x if f(x, False) <= f(x0, False) else x0
-
-
-def broyden_jacobian(resid: Callable[[FloatArray], FloatArray]) -> Callable[[FloatArray], FloatArray]:
-    """The Jacobian of ``resid`` (µm per unit of the box) for the polish's trust-region steps: forward
-    differences at the start (step 1e-4, inward at the upper bound), then Broyden's rank-one update at
-    each later point, J ← J + (Δr − J·Δx)·Δxᵀ/|Δx|², which meets the secant condition J·Δx = Δr. Each
-    iteration then costs one evaluation instead of one per parameter more (why: a joint polish of four
-    parameters was the diagnosis's costliest step)."""
-    st: dict[str, FloatArray] = {}
-
-    def jac(v: FloatArray) -> FloatArray:
-        v = np.asarray(v, dtype=float)
-        r = resid(v)
-        if "J" not in st:
-            J = np.empty((r.size, v.size))
-            for i in range(v.size):
-                h = 1e-4 * max(1.0, abs(v[i]))
-                if v[i] + h > 1.0:
-                    h = -h
-                w = v.copy()
-                w[i] += h
-                J[:, i] = (resid(w) - r) / (w[i] - v[i])
-        else:
-            J = st["J"]
-            dx = v - st["x"]
-            dd = float(dx @ dx)
-            if dd > 0.0:
-                J = J + np.outer(r - st["r"] - J @ dx, dx) / dd
-        st["J"], st["x"], st["r"] = J, v.copy(), r
-        return J
-
-    return jac
-
-
-def _local(f: Objective, x0: FloatArray, step: FloatArray, search: bool, k: int) -> FloatArray:
-    f0 = f(x0, search)
-    scale = f0 if f0 > 0 and math.isfinite(f0) else 1.0
-    if k == 1:
-        lo, hi = max(0.0, float(x0[0] - step[0])), min(1.0, float(x0[0] + step[0]))
-        res = minimize_scalar(
-            lambda v: f(np.array([v]), search) / scale,
-            bounds=(lo, hi),
-            method="bounded",
-            options={"xatol": 1e-3 if search else 3e-4, "maxiter": 10 if search else 6},
-        )
-        x = np.array([float(res.x)])
-        return x if f(x, search) <= f0 else x0
-    simplex = [x0] + [
-        np.clip(x0 + step[i] * np.eye(k)[i] * (1 if x0[i] < 0.5 else -1), 0, 1) for i in range(k)
-    ]
-    res = minimize(
-        lambda v: f(v, search) / scale,
-        x0,
-        method="Nelder-Mead",
-        bounds=[(0.0, 1.0)] * k,
-        options={
-            "initial_simplex": np.array(simplex),
-            "maxfev": (12 if search else 8) * k,
-            "xatol": 1e-3,
-            "fatol": 1e-7,
-        },
-    )
-    x = np.clip(np.asarray(res.x, dtype=float), 0.0, 1.0)
-    return x if f(x, search) <= f0 else x0
 
 
 # ===================================================================================== calibration
@@ -459,13 +306,14 @@ def fit_effect(name: str, base: Twin, data: Dataset, refit: Sequence[str] = ()) 
     base_search = solve(data, base.config, base.model, linear_effects_of(refit), search=True, shape=bouc_wen)
     gate = base_search.sse - POLISH_GAIN * max(base_search.sse - base_search.n_rows * data.floor_mse, 0.0)
     own_fun = residual(own, base.config)
-    best = search_unit(own_fun, [f for _, f in own], gate=gate)
-    promising = _sse_of(own_fun)(best, True) <= gate
+    # promising: judged where the search ended, not where the polish took it (the polish works on all
+    # fitting rows, so a parameter the search rows confound with a held one may move off their minimum)
+    best, promising = search_unit(own_fun, [f for _, f in own], gate=gate)
     slots = own + extra + held
     x = np.r_[best, unit_coordinates(base.config, extra + held)]
     if (held or extra) and promising:
         fun = residual(slots, base.config)
-        x = _polish(fun, _sse_of(fun), x)
+        x = polish(fun, sse_of(fun), x)
     cfg = configured(base.config, slots, x)
     if not promising:  # scored as it is: converging the loop shape for it would buy nothing
         sol = solve(data, cfg, base.model, linear)
@@ -476,7 +324,7 @@ def fit_effect(name: str, base: Twin, data: Dataset, refit: Sequence[str] = ()) 
         if helps and config_shift(shape_of.hysteresis, cfg.hysteresis) >= SHAPE_MOVED:
             shape_of = cfg
             fun = residual(slots, base.config)
-            x = _polish(fun, _sse_of(fun), x)
+            x = polish(fun, sse_of(fun), x)
             cfg, sol = converge_shape(data, configured(cfg, slots, x), linear)
     else:
         sol = solve(data, cfg, base.model, linear)
@@ -492,25 +340,48 @@ def refit_effects(base: Twin, names: Sequence[str], data: Dataset) -> tuple[Twin
     """``base`` with its effects ``names`` refitted jointly from where they are (their searched
     parameters polished together, every linear one and the twin's own solved, a Bouc–Wen loop shape
     converged): a chain's effects before the next round, so that a candidate is not credited with what
-    completing their fit achieves. Returns the twin and its fitting-row error (µm²)."""
+    completing their fit achieves. Returns the twin and its fitting-row error (µm²).
+
+    For a Bouc–Wen twin the polish and the shape's convergence alternate, up to ``REFIT_PASSES`` times,
+    while a pass lowers the error by ``REFIT_GAIN`` or more: the polish holds the loop shape, and a delay
+    polished on the shape calibration left stops short of the one the converged shape wants (amplifier
+    slew + sensor delay: 1.48 ms against 1.54, and a resonance then named for the rest)."""
     slots: list[Slot] = [(n, f) for n in names for f in fit_params(EFFECTS[n], base.config, data)]
     linear = linear_effects_of(names)
     bouc_wen = is_bouc_wen(base.config)
 
-    def fun(v: FloatArray, search: bool) -> FloatArray | None:
-        try:
-            cfg = configured(base.config, slots, v)
-        except (ValidationError, ValueError):
-            return None
-        return solve(data, cfg, base.model, linear, search=search, shape=bouc_wen).residual
+    def residual_on(shape: PlantConfig) -> Residual:
+        def fun(v: FloatArray, search: bool) -> FloatArray | None:
+            try:
+                cfg = configured(shape, slots, v)
+            except (ValidationError, ValueError):
+                return None
+            return solve(data, cfg, base.model, linear, search=search, shape=bouc_wen).residual
 
-    x = _polish(fun, _sse_of(fun), unit_coordinates(base.config, slots)) if slots else np.zeros(0)
-    cfg = configured(base.config, slots, x)
-    if bouc_wen:
-        cfg, sol = converge_shape(data, cfg, linear)
-    else:
-        sol = solve(data, cfg, base.model, linear)
-    return fitted_twin(base, cfg, sol), sol.sse
+        return fun
+
+    x = unit_coordinates(base.config, slots) if slots else np.zeros(0)
+    cur, best = base.config, None
+    for _ in range(REFIT_PASSES if bouc_wen and slots else 1):
+        fun = residual_on(cur)
+        x = polish(fun, sse_of(fun), x) if slots else x
+        cfg = configured(cur, slots, x)
+        if bouc_wen:
+            cfg, sol = converge_shape(data, cfg, linear)
+        else:
+            sol = solve(data, cfg, base.model, linear)
+        if best is not None and not sol.sse < (1.0 - REFIT_GAIN) * best[1].sse:
+            if sol.sse < best[1].sse:
+                best = (cfg, sol)
+            break
+        best = (cfg, sol)
+        cur = cfg
+    assert best is not None
+    return fitted_twin(base, best[0], best[1]), best[1].sse
+
+
+REFIT_PASSES = 4
+REFIT_GAIN = 0.01
 
 
 SHAPE_MOVED = 0.02
