@@ -41,7 +41,11 @@ STATUS_NO_LOAD = 8  # this rig has no load sensor: f_n is nan
 
 
 class DriverError(Exception):
-    """A driver failure during a run (exit status 3 when it ends one)."""
+    """A driver failure during a run (exit status 3 when it ends one). ``partial``: what a device-timed
+    playback had recorded before the failure (``play_timed`` reads the device's recorder as it plays, so
+    a device that stops answering leaves the samples read so far), None when there is none."""
+
+    partial: TimedRecord | None = None
 
 
 class DriverTimeout(DriverError, TimeoutError):

@@ -28,6 +28,7 @@ import numpy as np
 from drivers.base import (
     DeviceFault,
     DeviceReplyError,
+    DriverError,
     DriverTimeout,
     HardwareLimits,
     TimedGrid,
@@ -163,7 +164,9 @@ class GcsTimedPlayback:
     def play_timed(self, u_v: Any, grid: TimedGrid, watch: Watch | None = None) -> TimedRecord:
         """Play ``u_v`` through the wave generator and return what the data recorder recorded (see the
         module docstring). A ``watch`` reason stops the generator where it is (the output stays there;
-        the caller ramps it down); what was recorded up to then is returned."""
+        the caller ramps it down); what was recorded up to then is returned. The recorder is read in whole
+        ``DRR?`` chunks as they fill, so a failure mid-playback carries the points read so far
+        (``DriverError.partial``)."""
         if self.port is None:
             raise TransportError(f"{self.s.url}: play before open")
         info = grid.info
@@ -203,47 +206,66 @@ class GcsTimedPlayback:
         t_start = time.monotonic()
         deadline = t_start + grid.duration_s * 2.0 + 10.0  # a controller that stops recording
         recorded = 0
-        while True:
-            self._send(poll)
-            limit = time.monotonic() + self.s.open_timeout_s
-            assert self.reader is not None
-            try:
-                x = parse_value(self.reader.read_reply(limit), self._axis)
-                recorded = int(parse_value(self.reader.read_reply(limit), b"1"))
-                running = parse_int(self.reader.read_reply(limit), "#9") & 1
-            except (DriverTimeout, DeviceReplyError):
-                self._desync = True
-                raise
-            done = recorded >= grid.n_records and not running
-            self._wave_running = bool(running)
-            if watch is not None and not done:
-                reason = watch(time.monotonic() - t_start, x, min(1.0, recorded / grid.n_records))
-                if reason:
-                    self._send(b"WGO %d 0\n" % WAVE_GENERATOR)
-                    self._wave_running = False
-                    stopped_by = reason
-                    recorded = int(parse_value(self._q("DRL? 1"), b"1"))
-                    break
-            if done:
-                break
-            if time.monotonic() > deadline:
-                raise DriverTimeout(
-                    f"{self.s.url}: the data recorder holds {recorded} of {grid.n_records} points "
-                    f"{time.monotonic() - t_start:.1f} s after WGO"
-                )
-            time.sleep(self.s.poll_s)
         rows: list[list[float]] = []
+        tables = " ".join(str(t) for t in range(1, cols + 1))
         chunk_n = DRR_CHUNK * 2 // cols
-        for start in range(1, min(recorded, grid.n_records) + 1, chunk_n):
-            count = min(chunk_n, grid.n_records - start + 1, recorded - start + 1)
-            tables = " ".join(str(t) for t in range(1, cols + 1))
-            header, chunk = parse_gcs_array(self._q(f"DRR? {start} {count} {tables}", 5.0))
-            if len(chunk) != count or (chunk and len(chunk[0]) != cols):
-                raise DeviceReplyError(
-                    f"{self.s.url}: DRR? {start} {count} answered {len(chunk)} rows "
-                    f"(NDATA {header.get('NDATA')}, DIM {header.get('DIM')})"
-                )
-            rows += chunk
+
+        def fetch(upto: int) -> None:
+            """Read the recorder's points after those in ``rows`` up to point ``upto`` (1-based)."""
+            while len(rows) < upto:
+                start = len(rows) + 1
+                count = min(chunk_n, upto - len(rows))
+                header, chunk = parse_gcs_array(self._q(f"DRR? {start} {count} {tables}", 5.0))
+                if len(chunk) != count or (chunk and len(chunk[0]) != cols):
+                    raise DeviceReplyError(
+                        f"{self.s.url}: DRR? {start} {count} answered {len(chunk)} rows "
+                        f"(NDATA {header.get('NDATA')}, DIM {header.get('DIM')})"
+                    )
+                rows.extend(chunk)
+
+        try:
+            while True:
+                self._send(poll)
+                limit = time.monotonic() + self.s.open_timeout_s
+                assert self.reader is not None
+                try:
+                    x = parse_value(self.reader.read_reply(limit), self._axis)
+                    recorded = int(parse_value(self.reader.read_reply(limit), b"1"))
+                    running = parse_int(self.reader.read_reply(limit), "#9") & 1
+                except (DriverTimeout, DeviceReplyError):
+                    self._desync = True
+                    raise
+                done = recorded >= grid.n_records and not running
+                self._wave_running = bool(running)
+                if watch is not None and not done:
+                    reason = watch(time.monotonic() - t_start, x, min(1.0, recorded / grid.n_records))
+                    if reason:
+                        self._send(b"WGO %d 0\n" % WAVE_GENERATOR)
+                        self._wave_running = False
+                        stopped_by = reason
+                        recorded = int(parse_value(self._q("DRL? 1"), b"1"))
+                        break
+                if done:
+                    break
+                if time.monotonic() > deadline:
+                    raise DriverTimeout(
+                        f"{self.s.url}: the data recorder holds {recorded} of {grid.n_records} points "
+                        f"{time.monotonic() - t_start:.1f} s after WGO"
+                    )
+                # whole chunks as they fill, so that a device that stops answering leaves them on the host
+                fetch(len(rows) + (min(recorded, grid.n_records) - len(rows)) // chunk_n * chunk_n)
+                time.sleep(self.s.poll_s)
+            fetch(min(recorded, grid.n_records))
+        except DriverError as exc:
+            exc.partial = self._timed_record(rows, cols, load_table, grid, "driver_error")
+            raise
+        return self._timed_record(rows, cols, load_table, grid, stopped_by)
+
+    def _timed_record(
+        self, rows: list[list[float]], cols: int, load_table: bool, grid: TimedGrid, stopped_by: str
+    ) -> TimedRecord:
+        """The recorder's ``rows`` (output V, position µm, and the load input V with ``load_table``) as a
+        record on ``grid``."""
         data = np.asarray(rows, dtype=float).reshape(-1, cols)
         k = data.shape[0]
         s = self.s
@@ -255,5 +277,5 @@ class GcsTimedPlayback:
             f_n=f_n,
             complete=not stopped_by and k >= grid.n_records,
             stopped_by=stopped_by,
-            info=dict(info),
+            info=dict(grid.info),
         )

@@ -265,7 +265,9 @@ def test_daq_card_that_fails_mid_excitation(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("timed", [False, True])
 def test_gcs_controller_that_stops_answering_mid_excitation(tmp_path: Path, timed: bool) -> None:
-    proc, info = spawn_device("gcs", "--rig", GCS, "--tcp", "127.0.0.1:0", "--mute-at-s", "1.5")
+    # device-timed: muted 1.2 s into the playback itself (the table's upload takes a varying time first)
+    mute = ["--mute-at-s", "1.2", "--mute-from", "wgo"] if timed else ["--mute-at-s", "1.5"]
+    proc, info = spawn_device("gcs", "--rig", GCS, "--tcp", "127.0.0.1:0", *mute)
     try:
         out = tmp_path / "g.rtlrec"
         mode = ["--device-timed"] if timed else []
@@ -281,8 +283,14 @@ def test_gcs_controller_that_stops_answering_mid_excitation(tmp_path: Path, time
     assert r.returncode == 3, r.stderr
     o = one_json(r)
     assert o["faults"][0]["kind"] == "driver_error" and "Timeout" in o["faults"][0]["detail"]
-    rec = read_recording(out)  # the device kept its data: the recording holds the header and summary
-    assert rec.summary is not None and rec.summary["outcome"] == "fault"
+    rec = read_recording(out)  # the recorder's chunks read while it played are kept, up to the fault
+    assert not rec.torn and rec.summary is not None and rec.summary["outcome"] == "fault"
+    assert rec.summary["stop"]["by"] == "driver_error"
+    t, x, u = rec.columns["t_s"], rec.columns["x_um"], rec.columns["u_v"]
+    period = rec.header["period_s"]
+    assert 0.2 <= t.size * period <= 1.2 + 1e-9  # at least one whole chunk, nothing from after the mute
+    assert np.allclose(np.diff(t), period) and np.all(np.isfinite(x))
+    assert np.ptp(u) > 20.0 and np.max(np.abs(np.diff(u))) <= 2e5 * period + 1e-9  # played, slew-limited
 
 
 # ------------------------------------------------------------------------------- excite, GCS over TCP

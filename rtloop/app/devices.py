@@ -5,7 +5,8 @@
 against it in the runtime's own fixed-rate loop (the daemon, open loop: a 1 Hz sine over 10–90 % of the
 output range) as a self-check. Each calls ``ready(info, text)`` once it serves, then blocks; the exit
 status is 0 at the end of ``duration_s``, 130 on a signal, 3 when the device fails. ``mute_at_s`` (gcs
-only): the controller stops answering that long after its first request (fault injection).
+only): the controller stops answering that long after its first request, or with ``mute_from="wgo"``
+after its wave generator first starts (fault injection).
 """
 
 from __future__ import annotations
@@ -77,6 +78,7 @@ def serve(
     pty: bool = False,
     duration_s: float | None = None,
     mute_at_s: float | None = None,
+    mute_from: str = "request",
 ) -> int:
     """Serve ``device`` (one of :data:`DEVICES`) for ``rig`` until a signal or ``duration_s``."""
     if mute_at_s is not None and device != "gcs":
@@ -88,7 +90,7 @@ def serve(
         return serve_daq(rig, ready, duration_s)
     with StopSignals() as stop:
         if device == "gcs":
-            return _serve_gcs(rig, ready, stop, tcp, pty, duration_s, mute_at_s)
+            return _serve_gcs(rig, ready, stop, tcp, pty, duration_s, mute_at_s, mute_from)
         _check_kind(rig, device, "can")
         if tcp or pty:
             raise BadInputError("--tcp/--pty", None, "a CAN node serves the rig's bus (driver.interface)")
@@ -103,6 +105,7 @@ def _serve_gcs(
     pty: bool,
     duration_s: float | None,
     mute_at_s: float | None = None,
+    mute_from: str = "request",
 ) -> int:
     from drivers.gcs import GcsSettings
     from sim_backends.virtual.gcs import DEFAULT_PORT, GcsController, GcsServer, LoadCellInput
@@ -115,7 +118,9 @@ def _serve_gcs(
     endpoint = tcp or ("127.0.0.1", DEFAULT_PORT)
     plant = _rig_plant(rig)
     plant.step(0.0, 0.0)  # compiles (or loads) the plant's kernels now, not during the first request
-    controller = GcsController(plant, axis=ids[0], channel=ids[1], mute_at_s=mute_at_s, load_cell=load_cell)
+    controller = GcsController(
+        plant, axis=ids[0], channel=ids[1], mute_at_s=mute_at_s, load_cell=load_cell, mute_from=mute_from
+    )
     server = GcsServer(controller)
     info: dict[str, Any] = {"device": "gcs", "rig": str(rig.path)}
     if pty:

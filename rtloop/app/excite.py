@@ -171,8 +171,23 @@ def timed_playback(
         raise RunFault(f"{driver.transport}: no plan of the device fits the excitation and its ramp to safe")
     if table.shape[0] < grid.n_points:  # the device plays whole records: hold the last value
         table = np.concatenate((table, np.full(grid.n_points - table.shape[0], table[-1])))
-    record = driver.play_timed(table, grid, watch)
+    try:
+        record = driver.play_timed(table, grid, watch)
+    except DriverError as exc:
+        if exc.partial is None:
+            raise
+        raise PlaybackFault(exc, TimedPlayback(grid, table, n_main, exc.partial)) from exc
     return TimedPlayback(grid, table, n_main, record)
+
+
+class PlaybackFault(DriverError):
+    """A driver failure during a device-timed playback (``cause``), with what the device had recorded
+    before it (``playback``: its record is ``DriverError.partial``)."""
+
+    def __init__(self, cause: DriverError, playback: TimedPlayback) -> None:
+        super().__init__(str(cause))
+        self.cause = cause
+        self.playback = playback
 
 
 # ----------------------------------------------------------------------------------- the command
@@ -469,7 +484,10 @@ def _excite_device_timed(
                 last = float(play.record.u_v[-1])
                 ramp(driver, last, safe_v, _ramp_rate(rig, last, safe_v), ramp_period)
         except DriverError as exc:
-            detail = f"{type(exc).__name__}: {exc}"
+            cause = exc.cause if isinstance(exc, PlaybackFault) else exc
+            if isinstance(exc, PlaybackFault):
+                play = exc.playback  # the samples read from the device before it failed are kept
+            detail = f"{type(cause).__name__}: {cause}"
             faults.append({"t_s": time.monotonic() - t_started, "kind": "driver_error", "detail": detail})
         except BadInputError:  # refused on the device's grid: nothing played
             out.unlink(missing_ok=True)

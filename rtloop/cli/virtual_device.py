@@ -30,6 +30,12 @@ def add(sub: Any) -> None:
         metavar="S",
         help="gcs: stop answering S seconds after the first request (fault injection)",
     )
+    p.add_argument(
+        "--mute-from",
+        choices=["request", "wgo"],
+        default="request",
+        help="gcs: count --mute-at-s from the first request (default) or from the wave generator's start",
+    )
     add_set(p)
     add_json(p)
     p.set_defaults(handler=handle)
@@ -62,4 +68,13 @@ def handle(args: argparse.Namespace) -> int:
     def ready(info: dict[str, Any], text: str) -> None:
         emit(args, info, text)
 
-    return serve(args.device, rig, ready, tcp=tcp, pty=args.pty, duration_s=duration, mute_at_s=mute)
+    return serve(
+        args.device,
+        rig,
+        ready,
+        tcp=tcp,
+        pty=args.pty,
+        duration_s=duration,
+        mute_at_s=mute,
+        mute_from=args.mute_from,
+    )

@@ -44,8 +44,9 @@ parameter, 73 not while the wave generator runs, 75 no wave table selected, 77 n
 data, 79 open-loop value with servo on, 401–406 wave table and generator errors); a query with an error
 does not answer; nothing stops the server.
 
-Fault injection: ``mute_at_s`` seconds after the first request the controller stops answering (it keeps
-running its servo cycles), as a controller whose interface hangs.
+Fault injection: ``mute_at_s`` seconds after the first request (``mute_from="wgo"``: after the wave
+generator's first start) the controller stops answering (it keeps running its servo cycles), as a controller
+whose interface hangs.
 """
 
 from __future__ import annotations
@@ -145,7 +146,10 @@ class GcsController(WaveGeneratorCommands, DataRecorderCommands):
         t = self.now()
         if self._first_request_t is None:
             self._first_request_t = t
-        return self.mute_at_s is not None and t - self._first_request_t >= self.mute_at_s
+        if self.mute_at_s is None:
+            return False
+        ref = self._first_request_t if self.mute_from == "request" else self._wgo_t
+        return ref is not None and t - ref >= self.mute_at_s
 
     def handle(self, line: bytes) -> bytes:
         """Execute one request (without its LF); the reply bytes, empty for a set command or an error."""

@@ -123,6 +123,7 @@ class ControllerState:
         channel: str = CHANNEL,
         mute_at_s: float | None = None,
         load_cell: LoadCellInput | None = None,
+        mute_from: str = "request",
     ) -> None:
         self.plant = plant
         self.now = now
@@ -141,7 +142,9 @@ class ControllerState:
         self.target_um = 0.0
         self.requests = 0
         self.mute_at_s = mute_at_s
+        self.mute_from = mute_from  # "request": after the first request; "wgo": after the first WGO
         self._first_request_t: float | None = None
+        self._wgo_t: float | None = None
         self._lock = threading.Lock()
         # the servo clock: cycle k runs at t0 + k·h; ``tick`` is the next cycle to run
         self.t0 = float(now())

@@ -241,6 +241,8 @@ class WaveGeneratorCommands(ControllerState):
             self._set_error(E_WAVE_TABLE_NOT_DEFINED)
             return b""
         g.mode, g.running, g.start_tick, g.cycles_done = mode, True, self.tick, 0
+        if self._wgo_t is None:
+            self._wgo_t = self.now()
         self._trigger_recording(TRIG_DEFAULT)
         return b""
 
