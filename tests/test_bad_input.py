@@ -267,6 +267,36 @@ def good_lab_files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, bytes]
     return {".mat": (d / "a.mat").read_bytes(), ".h5": (d / "a.h5").read_bytes(), ".npz": buf.getvalue()}
 
 
+def test_an_hdf5_file_that_crashes_the_hdf5_library_is_one_line_of_bad_input(
+    tmp_path: Path, good_lab_files: dict[str, bytes], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # libhdf5 segfaulted on a fuzzed attribute in CI: the parse runs in a child, here killed by SIGSEGV
+    import os
+    import signal
+    import threading
+
+    from rtloop.telemetry import labfiles
+
+    p = tmp_path / "a.h5"
+    p.write_bytes(good_lab_files[".h5"])
+    forked = labfiles.read_hdf5(p)  # the child's table crosses intact
+    assert forked.columns["x_um"].size == 200 and forked.units["x_um"] == "µm"
+    busy = threading.Event()  # with another thread running, the child is a fresh interpreter instead
+    other = threading.Thread(target=busy.wait, daemon=True)
+    other.start()
+    try:
+        fresh = labfiles.read_hdf5(p)
+    finally:
+        busy.set()
+        other.join()
+    assert fresh.units == forked.units
+    assert all(np.array_equal(fresh.columns[k], v) for k, v in forked.columns.items())
+    monkeypatch.setattr(labfiles, "_parse_hdf5", lambda src, fmt: os.kill(os.getpid(), signal.SIGSEGV))
+    with pytest.raises(BadInputError) as err:
+        read_file(p)
+    assert str(err.value) == f"{p}: not a readable HDF5 file (the HDF5 library failed on it: signal 11)"
+
+
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_malformed_mat_hdf5_and_npz_are_data_or_one_line_of_bad_input(

@@ -19,7 +19,13 @@ Read back (and from other tools' files) by :func:`read_mat` and :func:`read_hdf5
 
 from __future__ import annotations
 
+import faulthandler
 import json
+import multiprocessing
+import pickle
+import subprocess
+import sys
+import threading
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -196,10 +202,73 @@ def _attr_text(v: Any) -> str | None:
 
 
 def read_hdf5(path: str | Path, fmt: str = "hdf5") -> Table:
-    """An HDF5 file's numeric datasets as columns (named by path), their ``units`` attributes as units."""
+    """An HDF5 file's numeric datasets as columns (named by path), their ``units`` attributes as units.
+
+    The file is parsed in a child process: libhdf5 can crash on a damaged file (a segmentation fault, not
+    an exception; seen with a fuzzed attribute), and a damaged file must be one line of bad input, not the
+    end of the process that reads it. The child is a fork when this process runs one thread (cheap), else
+    a fresh interpreter (a fork beside other threads could inherit a lock one of them holds)."""
+    _h5py()
+    src = str(Path(path))
+    result = _hdf5_in_fork(src, fmt) if threading.active_count() == 1 else _hdf5_in_interpreter(src, fmt)
+    if isinstance(result, BadInputError):
+        raise result
+    if isinstance(result, Table):
+        return result
+    kind = "MAT (v7.3)" if fmt == "mat" else "HDF5"
+    raise BadInputError(src, None, f"not a readable {kind} file (the HDF5 library failed on it: {result})")
+
+
+def _hdf5_in_fork(src: str, fmt: str) -> Table | BadInputError | str:
+    """:func:`_parse_hdf5` in a forked child: its table or bad input, or how it died (text)."""
+    receive, send = multiprocessing.Pipe(duplex=False)
+    child = multiprocessing.get_context("fork").Process(target=_parse_hdf5_into, args=(src, fmt, send))
+    child.start()
+    send.close()
+    try:
+        result: Table | BadInputError | str = receive.recv()  # before join: a large table fills the pipe
+    except EOFError:
+        result = ""
+    finally:
+        receive.close()
+    child.join()
+    code = child.exitcode
+    return result or (f"signal {-code}" if code is not None and code < 0 else "no result")
+
+
+_CHILD = """import pickle, sys
+from rtloop.telemetry.labfiles import _parse_hdf5_into
+class Out:
+    def send(self, obj): sys.stdout.buffer.write(pickle.dumps(obj))
+    def close(self): sys.stdout.flush()
+_parse_hdf5_into(sys.argv[1], sys.argv[2], Out())
+"""
+
+
+def _hdf5_in_interpreter(src: str, fmt: str) -> Table | BadInputError | str:
+    """:func:`_parse_hdf5` in a fresh interpreter: its table or bad input, or how it died (text)."""
+    run = subprocess.run([sys.executable, "-c", _CHILD, src, fmt], capture_output=True, check=False)
+    if run.returncode != 0 or not run.stdout:
+        return f"signal {-run.returncode}" if run.returncode < 0 else "no result"
+    out: Table | BadInputError = pickle.loads(run.stdout)  # our own child's pickle
+    return out
+
+
+def _parse_hdf5_into(src: str, fmt: str, send: Any) -> None:
+    """The child of :func:`read_hdf5`: the table, or the bad input, through ``send``."""
+    faulthandler.disable()  # a crash here is reported by the parent in one line, not as a traceback
+    try:
+        out: Table | BadInputError = _parse_hdf5(src, fmt)
+    except BadInputError as exc:
+        out = exc
+    send.send(out)
+    send.close()
+
+
+def _parse_hdf5(src: str, fmt: str) -> Table:
+    """:func:`read_hdf5`'s parse, in this process."""
     h5py = _h5py()
-    p = Path(path)
-    src = str(p)
+    p = Path(src)
     cols: dict[str, NDArray[Any]] = {}
     units: dict[str, str] = {}
     scalars: dict[str, Any] = {}
