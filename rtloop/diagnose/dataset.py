@@ -1,12 +1,13 @@
 """The data a diagnosis fits and scores on: the recordings with their fine-grid replays
 (:mod:`rtloop.diagnose.replay`), their splits into fitting and held-out blocks
 (:mod:`rtloop.diagnose.split`), and the decimated fitting rows (the first ``SEARCH_SHARE`` of each
-recording's for a search) that :func:`rtloop.diagnose.fit.solve` solves on.
+recording's for a search) that :func:`rtloop.diagnose.fit.solve` solves on. A search runs on the same
+rows replayed for a twin stepping ``SEARCH_COARSE`` times the internal step (:meth:`Dataset.coarse`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -20,6 +21,7 @@ IntArray = NDArray[np.int64]
 MAX_FIT_ROWS = 24_000
 SEARCH_SHARE = 0.5
 MAX_SEARCH_ROWS = 12_000
+SEARCH_COARSE = 2
 
 
 @dataclass
@@ -34,6 +36,16 @@ class Dataset:
     hold: Hold
     floor_mse: float = 0.0
     """The noise floor² (µm²) once known: the part of a fit's error no parameter can take."""
+    _coarse: Dataset | None = field(default=None, repr=False)
+
+    def coarse(self, internal_step_s: float) -> Dataset:
+        """The same recordings, splits and rows, replayed for a twin stepping ``SEARCH_COARSE`` ·
+        ``internal_step_s`` (s): half the kernel's steps for a search (built once, on first use)."""
+        if self._coarse is None:
+            reps = [replay(tr, SEARCH_COARSE * internal_step_s, self.hold) for tr in self.traces]
+            self._coarse = Dataset(self.traces, reps, self.splits, self.fit_rows, self.search_rows, self.hold)
+        self._coarse.floor_mse = self.floor_mse
+        return self._coarse
 
     @property
     def columns(self) -> list[str]:

@@ -8,7 +8,10 @@ one, the zero — by bounded least squares (:func:`rtloop.identify.lsq.bounded_l
 rows. Only the effect's other parameters (one to three, bounded, in the unit space of its
 ``sim_backends.effects.FitParam``) are searched: a coarse grid, then a bounded local search (Brent in one
 dimension, Nelder–Mead in more), first on the fitting rows of the first ``SEARCH_SHARE`` of each recording
-(the kernel stops after its last row, so this halves the cost), then polished on all of them.
+(the kernel stops after its last row, so this halves the cost) and on the twin stepping ``SEARCH_COARSE``
+times its internal step (half the cost again; the rows' reading shifted by what that twin misses of the
+fine one at the base, so the discretisation is nobody's to absorb), then polished on all of them on the
+fine twin. The effects of ``FINE_SEARCH`` are searched on the fine twin.
 
 A Bouc–Wen twin's loop shape β, γ is refitted by Gauss–Newton (shape columns ∂h/∂β, ∂h/∂γ in the design,
 :func:`converge_shape`) in calibration, and to first order inside every candidate evaluation (the shape
@@ -27,7 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import ValidationError
 
-from rtloop.diagnose.dataset import Dataset
+from rtloop.diagnose.dataset import SEARCH_COARSE, Dataset
 from rtloop.diagnose.derived import derived_of
 from rtloop.diagnose.design import Layout, TwinDesign, config_of, linear_bounds, model_of
 from rtloop.diagnose.memo import SOLVED
@@ -74,10 +77,19 @@ def solve(
     linear_effects: Sequence[str] = (),
     search: bool = False,
     shape: bool = False,
+    coarse: bool = False,
+    shift: FloatArray | None = None,
 ) -> Solution:
     """The least-squares θ of ``config`` (hysteresis reference ``model``) on the fitting rows (the search
-    rows with ``search``); ``shape``: with the Bouc–Wen shape columns (a first-order re-fit of β, γ). With a
-    recorded load and no load branch in the hysteresis, the stack's compliance 1/k_s is solved too."""
+    rows with ``search``); ``shape``: with the Bouc–Wen shape columns (a first-order re-fit of β, γ);
+    ``coarse``: the twin stepping ``SEARCH_COARSE`` times its internal step (:meth:`Dataset.coarse`);
+    ``shift``: added to the recorded reading of the rows, in their order (µm). With a recorded load and no
+    load branch in the hysteresis, the stack's compliance 1/k_s is solved too."""
+    root = data
+    if coarse:
+        data = root.coarse(config.internal_step_s)
+        # not validated: the resonance's rule of steps per period is the fine twin's (see FINE_SEARCH)
+        config = config.model_copy(update={"internal_step_s": SEARCH_COARSE * config.internal_step_s})
     load_path = data.has_load and (model is None or model.h2 is None)
     td = TwinDesign(config, model, linear_effects, shape, load_path)
     key: tuple[Any, ...] = (
@@ -88,15 +100,15 @@ def solve(
         td.bank_key,
         td.post.packed.tobytes(),
     )
-    key += (config.model_dump_json(),)
-    sol: Solution | None = SOLVED.get(data, key)
+    key += (config.model_dump_json(), None if shift is None else shift.tobytes())
+    sol: Solution | None = SOLVED.get(root, key)
     if sol is None:
-        sol = _solve(data, td, search)
-        SOLVED.put(data, key, sol)
+        sol = _solve(data, td, search, shift)
+        SOLVED.put(root, key, sol)
     return sol
 
 
-def _solve(data: Dataset, td: TwinDesign, search: bool) -> Solution:
+def _solve(data: Dataset, td: TwinDesign, search: bool, shift: FloatArray | None = None) -> Solution:
     """:func:`solve` of the design ``td``, computed."""
     lay = td.layout
     blocks, targets = [], []
@@ -112,6 +124,8 @@ def _solve(data: Dataset, td: TwinDesign, search: bool) -> Solution:
         targets.append(tr.x_um[rows] - sig[:, -1])
     A = np.concatenate(blocks)
     b = np.concatenate(targets)
+    if shift is not None:
+        b = b + shift
     lo, hi = linear_bounds(lay)
     penalty = None
     if lay.family == "crpi":
@@ -293,17 +307,30 @@ def fit_effect(name: str, base: Twin, data: Dataset, refit: Sequence[str] = ()) 
     bouc_wen = is_bouc_wen(base.config)
     shape_of = base.config
 
+    coarse = not FINE_SEARCH.intersection([name, *base.config.enabled_effects()])
+    base_lin = linear_effects_of(refit)
+    base_search = solve(data, base.config, base.model, base_lin, search=True, shape=bouc_wen)
+    # the search runs on the coarse twin, with the search rows' reading shifted by how far the coarse base
+    # reads from the fine one: the discretisation's own error is not the candidate's to absorb (a shift
+    # of the residual instead would be taken up by the linear columns the candidate brings, a drift's)
+    shift = None
+    if coarse:
+        rc = solve(data, base.config, base.model, base_lin, True, bouc_wen, True).residual
+        shift = rc - base_search.residual  # r = prediction − reading
+        base_search = solve(data, base.config, base.model, base_lin, True, bouc_wen, True, shift)
+
     def residual(slots: Sequence[Slot], fixed: PlantConfig) -> Residual:
         def fun(v: FloatArray, search: bool) -> FloatArray | None:
             try:
                 cfg = configured(fixed.model_copy(update={"hysteresis": shape_of.hysteresis}), slots, v)
             except (ValidationError, ValueError):
                 return None
+            if search and coarse:
+                return solve(data, cfg, base.model, linear, True, bouc_wen, True, shift).residual
             return solve(data, cfg, base.model, linear, search=search, shape=bouc_wen).residual
 
         return fun
 
-    base_search = solve(data, base.config, base.model, linear_effects_of(refit), search=True, shape=bouc_wen)
     gate = base_search.sse - POLISH_GAIN * max(base_search.sse - base_search.n_rows * data.floor_mse, 0.0)
     own_fun = residual(own, base.config)
     # promising: judged where the search ended, not where the polish took it (the polish works on all
@@ -387,6 +414,11 @@ REFIT_GAIN = 0.01
 SHAPE_MOVED = 0.02
 REPOLISH_GAIN = 0.2
 POLISH_GAIN = 0.1
+FINE_SEARCH = frozenset({"resonance", "load_coupling"})
+"""Effects searched on the fine twin, as is every candidate beside one of them: a mode up to 7 kHz has
+under 4 coarse steps per period, and the hysteresis sees a replayed load one internal step late (see
+``rtloop.diagnose.kernels``), which the coarse twin doubles and the load coupling's threshold would take
+up."""
 
 
 def config_shift(a: object, b: object) -> float:
