@@ -47,7 +47,7 @@ def test_the_corrected_coarse_search_finds_the_fine_twins_minimum(name: str) -> 
     coarse_base = solve(data, tw.config, tw.model, (), search=True, shape=True, coarse=True)
     shift = coarse_base.residual - fine_base.residual
     # the shifted coarse base leaves of the fine base's error what lies outside the coarse columns
-    at_base = solve(data, tw.config, tw.model, (), True, True, True, shift).sse
+    at_base = solve(data, tw.config, tw.model, (), search=True, shape=True, coarse=True, shift=shift).sse
     assert at_base <= fine_base.sse * (1 + 1e-9)
     assert at_base == pytest.approx(fine_base.sse, rel=0.02)
     truth = TRUTHS[name]
@@ -59,7 +59,9 @@ def test_the_corrected_coarse_search_finds_the_fine_twins_minimum(name: str) -> 
         section = getattr(cfg, name).model_copy(update={**truth, first.name: float(val)})
         cfg = cfg.model_copy(update={name: section})
         fine.append(solve(data, cfg, tw.model, linear, search=True, shape=True).sse)
-        coarse.append(solve(data, cfg, tw.model, linear, True, True, True, shift).sse)
+        coarse.append(
+            solve(data, cfg, tw.model, linear, search=True, shape=True, coarse=True, shift=shift).sse
+        )
     i_fine, i_coarse = int(np.argmin(fine)), int(np.argmin(coarse))
     assert abs(i_fine - i_coarse) <= 1, (values[i_fine], values[i_coarse])
     assert 0 < i_fine < values.size - 1  # a minimum inside the span, not at its edge

@@ -315,9 +315,11 @@ def fit_effect(name: str, base: Twin, data: Dataset, refit: Sequence[str] = ()) 
     # of the residual instead would be taken up by the linear columns the candidate brings, a drift's)
     shift = None
     if coarse:
-        rc = solve(data, base.config, base.model, base_lin, True, bouc_wen, True).residual
+        rc = solve(data, base.config, base.model, base_lin, search=True, shape=bouc_wen, coarse=True).residual
         shift = rc - base_search.residual  # r = prediction − reading
-        base_search = solve(data, base.config, base.model, base_lin, True, bouc_wen, True, shift)
+        base_search = solve(
+            data, base.config, base.model, base_lin, search=True, shape=bouc_wen, coarse=True, shift=shift
+        )
 
     def residual(slots: Sequence[Slot], fixed: PlantConfig) -> Residual:
         def fun(v: FloatArray, search: bool) -> FloatArray | None:
@@ -326,7 +328,10 @@ def fit_effect(name: str, base: Twin, data: Dataset, refit: Sequence[str] = ()) 
             except (ValidationError, ValueError):
                 return None
             if search and coarse:
-                return solve(data, cfg, base.model, linear, True, bouc_wen, True, shift).residual
+                sol = solve(
+                    data, cfg, base.model, linear, search=True, shape=bouc_wen, coarse=True, shift=shift
+                )
+                return sol.residual
             return solve(data, cfg, base.model, linear, search=search, shape=bouc_wen).residual
 
         return fun
