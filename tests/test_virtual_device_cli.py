@@ -136,7 +136,10 @@ def test_can_node_in_another_process_over_udp_multicast() -> None:
 
 def test_daq_self_check_runs_for_its_duration(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.chdir(tmp_path)  # spawned as the installed package, from wherever the caller is
-    proc, info = _start("daq", "--rig", str(CONFIGS / "rig-pci1716.toml"), "--duration", "0.5")
+    # the overrun fault off: a stall of this shared VM (4 ms, 20 periods) would fault the real-time loop,
+    # which is the supervisor's business (its own tests), not this command's
+    rig = str(CONFIGS / "rig-pci1716.toml")
+    proc, info = _start("daq", "--rig", rig, "--duration", "0.5", "--set", "loop.max_consecutive_overruns=0")
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
     card = info["card"]
