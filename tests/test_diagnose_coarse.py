@@ -9,9 +9,9 @@ import pytest
 
 from rtloop.diagnose import fit as F
 from rtloop.diagnose.dataset import SEARCH_COARSE, make_dataset
-from rtloop.diagnose.fit import configured, fit_params, linear_effects_of, solve
+from rtloop.diagnose.fit import configured, fit_effect, fit_params, linear_effects_of, searched_coarse, solve
 from rtloop.diagnose.memo import forget
-from sim_backends.effects import EFFECTS
+from sim_backends.effects import EFFECTS, with_effect
 from tests.test_diagnose_fit import DURATION_S, LONGER, TRUTHS, _record, _twin
 
 HOLD = "spline"
@@ -31,6 +31,11 @@ def test_the_coarse_data_keeps_the_rows_and_floor_and_halves_the_steps() -> None
     for rc, rf in zip(coarse.replays, data.replays, strict=True):
         # the same recorded instants: every sample is picked from both grids at its own time
         np.testing.assert_allclose(rc.t_s[rc.pick], rf.t_s[rf.pick], rtol=0, atol=1e-12)
+    # another twin's step gets replays of its own, not the first step's
+    other = data.coarse(2.0 * tw.config.internal_step_s)
+    assert sum(int(r.counts.sum()) for r in other.replays) * 2 * SEARCH_COARSE == pytest.approx(
+        fine_steps, rel=1e-3
+    )
 
 
 @pytest.mark.parametrize("name", ["sensor_delay", "creep", "thermal_drift"])
@@ -80,3 +85,35 @@ def test_coarse_and_fine_solutions_are_kept_side_by_side(monkeypatch: pytest.Mon
     assert len(calls) == 2  # the fine solution survived the coarse one
     np.testing.assert_array_equal(again.residual, a.residual)
     assert not np.array_equal(a.residual, b.residual)  # the coarse twin is another twin
+
+
+def test_which_candidates_search_on_the_coarse_twin() -> None:
+    cfg = _twin(load=False).config
+    assert searched_coarse("sensor_delay", cfg) and searched_coarse("creep", cfg)
+    assert not searched_coarse("resonance", cfg)  # a narrow basin in frequency (see FINE_SEARCH)
+    assert not searched_coarse("load_coupling", cfg)
+    beside_mode = with_effect(cfg, "resonance", TRUTHS["resonance"])
+    assert searched_coarse("sensor_delay", beside_mode)  # the shift takes up what the coarse mode misses
+    beside_load = with_effect(cfg, "load_coupling", TRUTHS["load_coupling"])
+    assert not searched_coarse("sensor_delay", beside_load)  # the late load is in every row
+
+
+def test_a_delay_beside_a_resonance_is_searched_coarse_and_found(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A twin that holds the stack's resonance, a recording with a sensor delay too: the delay's search
+    runs on the coarse twin, and the fit recovers the delay as the fine search does."""
+    forget()
+    tw = _twin(load=False)
+    tw = tw.with_config(with_effect(tw.config, "resonance", TRUTHS["resonance"]), tw.zero_um, tw.model)
+    traces = _record(("resonance", "sensor_delay"), load=False)
+    data = make_dataset(traces, tw.config.internal_step_s, HOLD)
+    coarse_calls: list[bool] = []
+    real = F.solve
+
+    def counting(*a: object, **k: object) -> F.Solution:
+        coarse_calls.append(bool(k.get("coarse", False)))
+        return real(*a, **k)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(F, "solve", counting)
+    fit = fit_effect("sensor_delay", tw, data)
+    assert any(coarse_calls) and not all(coarse_calls)  # searched coarse, polished and scored fine
+    assert fit.params["delay_s"] == pytest.approx(TRUTHS["sensor_delay"]["delay_s"], rel=0.08)

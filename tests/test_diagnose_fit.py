@@ -36,19 +36,22 @@ TRUTHS: dict[str, dict[str, float]] = {  # inside each sampler's range; τ at th
 
 
 def _record(
-    truth: str | None, seed: int = 0, duration_s: float = DURATION_S, load: bool = True
+    truth: str | tuple[str, ...] | None, seed: int = 0, duration_s: float = DURATION_S, load: bool = True
 ) -> list[Trace]:
+    """A self-test recording of the effect ``truth`` (or of several at once) at its :data:`TRUTHS`."""
     cfg = selftest_twin_config()
     if not load:
         cfg = cfg.model_copy(
             update={"load_actuator": cfg.load_actuator.model_copy(update={"enabled": False})}
         )
-    if truth is not None:
-        cfg = with_effect(cfg, truth, TRUTHS[truth])
+    names = (truth,) if isinstance(truth, str) else truth or ()
+    for n in names:
+        cfg = with_effect(cfg, n, TRUTHS[n])
     cfg = cfg.model_copy(update={"seed": 7 + seed})
     rec = synthesize(cfg, excitation(np.random.default_rng(seed), duration_s), RATE_HZ, duration_s)
     f = rec["f_n"] if load else None
-    return [Trace(rec["t_s"], rec["u_v"], rec["x_um"], f, f"synthetic:{truth}")]
+    label = "+".join(truth) if isinstance(truth, tuple) else truth
+    return [Trace(rec["t_s"], rec["u_v"], rec["x_um"], f, f"synthetic:{label}")]
 
 
 def _twin(load: bool = True) -> Twin:

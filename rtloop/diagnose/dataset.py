@@ -37,13 +37,17 @@ class Dataset:
     floor_mse: float = 0.0
     """The noise floor² (µm²) once known: the part of a fit's error no parameter can take."""
     _coarse: Dataset | None = field(default=None, repr=False)
+    _coarse_step: float = field(default=0.0, repr=False)
 
     def coarse(self, internal_step_s: float) -> Dataset:
         """The same recordings, splits and rows, replayed for a twin stepping ``SEARCH_COARSE`` ·
-        ``internal_step_s`` (s): half the kernel's steps for a search (built once, on first use)."""
-        if self._coarse is None:
-            reps = [replay(tr, SEARCH_COARSE * internal_step_s, self.hold) for tr in self.traces]
+        ``internal_step_s`` (s): half the kernel's steps for a search (built on first use, and again for
+        another step)."""
+        step = SEARCH_COARSE * internal_step_s
+        if self._coarse is None or self._coarse_step != step:  # another twin's step: replayed anew
+            reps = [replay(tr, step, self.hold) for tr in self.traces]
             self._coarse = Dataset(self.traces, reps, self.splits, self.fit_rows, self.search_rows, self.hold)
+            self._coarse_step = step
         self._coarse.floor_mse = self.floor_mse
         return self._coarse
 

@@ -11,7 +11,8 @@ dimension, Nelder–Mead in more), first on the fitting rows of the first ``SEAR
 (the kernel stops after its last row, so this halves the cost) and on the twin stepping ``SEARCH_COARSE``
 times its internal step (half the cost again; the rows' reading shifted by what that twin misses of the
 fine one at the base, so the discretisation is nobody's to absorb), then polished on all of them on the
-fine twin. The effects of ``FINE_SEARCH`` are searched on the fine twin.
+fine twin. The effects of ``FINE_SEARCH`` are searched on the fine twin, and so is every candidate beside
+one of ``FINE_BESIDE``.
 
 A Bouc–Wen twin's loop shape β, γ is refitted by Gauss–Newton (shape columns ∂h/∂β, ∂h/∂γ in the design,
 :func:`converge_shape`) in calibration, and to first order inside every candidate evaluation (the shape
@@ -307,7 +308,7 @@ def fit_effect(name: str, base: Twin, data: Dataset, refit: Sequence[str] = ()) 
     bouc_wen = is_bouc_wen(base.config)
     shape_of = base.config
 
-    coarse = not FINE_SEARCH.intersection([name, *base.config.enabled_effects()])
+    coarse = searched_coarse(name, base.config)
     base_lin = linear_effects_of(refit)
     base_search = solve(data, base.config, base.model, base_lin, search=True, shape=bouc_wen)
     # the search runs on the coarse twin, with the search rows' reading shifted by how far the coarse base
@@ -420,10 +421,20 @@ SHAPE_MOVED = 0.02
 REPOLISH_GAIN = 0.2
 POLISH_GAIN = 0.1
 FINE_SEARCH = frozenset({"resonance", "load_coupling"})
-"""Effects searched on the fine twin, as is every candidate beside one of them: a mode up to 7 kHz has
-under 4 coarse steps per period, and the hysteresis sees a replayed load one internal step late (see
-``rtloop.diagnose.kernels``), which the coarse twin doubles and the load coupling's threshold would take
-up."""
+"""Effects searched on the fine twin. A mode up to 7 kHz has under 4 coarse steps per period, and a lightly
+damped one is a basin narrower than the grid's step, which the coarse twin's slightly other landscape
+sends the local searches out of (a 1.6 kHz mode of Q 11 missed). The hysteresis sees a replayed load one
+internal step late (see ``rtloop.diagnose.kernels``), which the coarse twin doubles and the load
+coupling's threshold would take up."""
+FINE_BESIDE = frozenset({"load_coupling"})
+"""Effects beside which every candidate is searched on the fine twin (its late load is in every row). A
+candidate beside a resonance is searched on the coarse twin: the shift takes up what that twin misses of
+the mode, and the candidate's own part (a creep, a delay) changes little between the two steps."""
+
+
+def searched_coarse(name: str, config: PlantConfig) -> bool:
+    """Whether candidate ``name`` is searched on the coarse twin beside the effects ``config`` holds."""
+    return name not in FINE_SEARCH and not FINE_BESIDE.intersection(config.enabled_effects())
 
 
 def config_shift(a: object, b: object) -> float:
