@@ -12,7 +12,7 @@ import pytest
 
 import rtloop.diagnose.chain as chain_mod
 from rtloop.diagnose.chain import MIN_CLOSED_PCT, chain
-from rtloop.diagnose.fit import CandidateFit, Scored
+from rtloop.diagnose.fit import CandidateFit, Scored, Warm
 
 FLOOR2 = 1.0  # floor² (µm²)
 N_CHUNKS = 40
@@ -34,16 +34,26 @@ class Script:
         self.refit_mse = refit_mse
         self.calls = 0
         self.refits: list[list[str]] = []
+        self.warms: list[dict[str, Any]] = []
 
     def candidate_round(
-        self, pool: list[str], base: Any, data: Any, workers: Any, bar: Any, recipe: Any, refit: list[str]
+        self,
+        pool: list[str],
+        base: Any,
+        data: Any,
+        workers: Any,
+        bar: Any,
+        recipe: Any,
+        refit: list[str],
+        warm: Any,
     ) -> list[tuple[CandidateFit, Scored]]:
         table = self.rounds[self.calls]
         self.calls += 1
+        self.warms.append(dict(warm))
         out = []
         for i, name in enumerate(pool):
             if name in table:
-                fit = CandidateFit(name, f"twin:{name}", {}, 1, sse=10.0)  # type: ignore[arg-type]
+                fit = CandidateFit(name, f"twin:{name}", {"p": float(self.calls)}, 1, sse=10.0)  # type: ignore[arg-type]
                 out.append((fit, scored(table[name], seed=i)))
         return out
 
@@ -95,3 +105,15 @@ def test_the_first_effect_is_kept_whatever_its_refit_gives(monkeypatch: pytest.M
     # the first effect's own refit is judged against the calibrated twin, not dropped by the chain rule
     script = Script([{"a": 11.0}, {}], refit_mse={"a": 11.0})
     assert run(script, monkeypatch, ["a", "b"]) == ["a"]
+
+
+def test_each_round_starts_its_candidates_where_the_round_before_left_them(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    script = Script(
+        [{"a": 11.0, "b": 60.0, "c": 100.0}, {"b": 3.0, "c": 11.0}, {"c": 3.0}], {"a": 11.0, "a+b": 3.0}
+    )
+    assert run(script, monkeypatch, ["a", "b", "c"]) == ["a", "b"]
+    assert script.warms[0] == {}  # the first round searches the grid
+    assert script.warms[1] == {n: Warm({"p": 1.0}, True) for n in "abc"}  # the fits of round 1
+    assert script.warms[2]["c"] == Warm({"p": 2.0}, True)

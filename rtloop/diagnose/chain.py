@@ -13,7 +13,7 @@ from scipy.stats import wilcoxon
 
 from rtloop.diagnose.dataset import Dataset
 from rtloop.diagnose.derived import derived_of
-from rtloop.diagnose.fit import CandidateFit, Scored, refit_effects, score
+from rtloop.diagnose.fit import CandidateFit, Scored, Warm, refit_effects, score
 from rtloop.diagnose.tasks import DataRecipe, candidate_round
 from rtloop.diagnose.twin import Twin
 from sim_backends.effects import EFFECTS
@@ -115,6 +115,7 @@ def chain(
     chosen: list[Candidate] = []
     base, base_score = cal, s1
     pool = list(pool)
+    warm: dict[str, Warm] = {}
     for rnd in range(1, max(1, max_effects) + 1):
         if not pool:
             break
@@ -146,9 +147,10 @@ def chain(
             Candidate(
                 cf, sc, gap_closed(base_score.heldout_mse, sc.heldout_mse, f2), paired_p(base_score, sc), rnd
             )
-            for cf, sc in candidate_round(pool, base, data, workers, bar, recipe, refit)
+            for cf, sc in candidate_round(pool, base, data, workers, bar, recipe, refit, warm)
         ]
         candidates += round_c
+        warm = {c.fit.effect: c.fit.warm for c in round_c}
         good = [c for c in round_c if c.significant] if (structural_gap or rnd > 1) else []
         if not good:
             break

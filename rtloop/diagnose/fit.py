@@ -12,7 +12,8 @@ dimension, Nelder–Mead in more), first on the fitting rows of the first ``SEAR
 times its internal step (half the cost again; the rows' reading shifted by what that twin misses of the
 fine one at the base, so the discretisation is nobody's to absorb), then polished on all of them on the
 fine twin. The effects of ``FINE_SEARCH`` are searched on the fine twin, and so is every candidate beside
-one of ``FINE_BESIDE``.
+one of ``FINE_BESIDE``. From a chain's second round on, a candidate's search is one local search from where
+its fit of the round before ended (:class:`Warm`), not the grid's.
 
 A Bouc–Wen twin's loop shape β, γ is refitted by Gauss–Newton (shape columns ∂h/∂β, ∂h/∂γ in the design,
 :func:`converge_shape`) in calibration, and to first order inside every candidate evaluation (the shape
@@ -234,6 +235,22 @@ class CandidateFit:
     sse: float
     basis: str = "calibrated"
     derived: dict[str, float] = field(default_factory=dict)
+    promising: bool = True
+    """Whether its search came down to the polish's gate (see :func:`fit_effect`)."""
+
+    @property
+    def warm(self) -> Warm:
+        """Where the next round starts this effect's search."""
+        return Warm(dict(self.params), self.promising)
+
+
+@dataclass(frozen=True)
+class Warm:
+    """An effect's fit of the round before (its parameters in their units, whether its search came down to
+    the gate): the next round's search of it starts there (:func:`fit_effect`)."""
+
+    params: dict[str, float]
+    promising: bool
 
 
 def fit_params(e: Effect, config: PlantConfig, data: Dataset) -> list[FitParam]:
@@ -277,16 +294,20 @@ def configured(base: PlantConfig, slots: Sequence[Slot], v: FloatArray) -> Plant
 
 def unit_coordinates(config: PlantConfig, slots: Sequence[Slot]) -> FloatArray:
     """The unit coordinates of ``config``'s values of ``slots`` (clipped to the box)."""
-    return np.array(
-        [min(max(f.to_unit(float(getattr(getattr(config, n), f.name))), 0.0), 1.0) for n, f in slots]
-    )
+    return np.array([_unit(f, float(getattr(getattr(config, n), f.name))) for n, f in slots])
+
+
+def _unit(f: FitParam, value: float) -> float:
+    return min(max(f.to_unit(value), 0.0), 1.0)
 
 
 def linear_effects_of(names: Sequence[str]) -> list[str]:
     return [n for n in names if any(f.linear for f in EFFECTS[n].fit)]
 
 
-def fit_effect(name: str, base: Twin, data: Dataset, refit: Sequence[str] = ()) -> CandidateFit:
+def fit_effect(
+    name: str, base: Twin, data: Dataset, refit: Sequence[str] = (), warm: Warm | None = None
+) -> CandidateFit:
     """Effect ``name`` added to ``base`` (its own parameters re-solved each time), fitted on the fitting
     part: its nonlinear parameters searched (a ``polish_only`` one held meanwhile), the linear one solved.
     ``refit``: effects already in ``base`` (chosen before) refitted jointly with it: the candidate is
@@ -298,7 +319,12 @@ def fit_effect(name: str, base: Twin, data: Dataset, refit: Sequence[str] = ()) 
     lowers the fitting error by at least ``REPOLISH_GAIN`` (one that explains little is not worth it), the
     parameters are polished again on the new shape, which is converged once more. A candidate whose search
     takes less than ``POLISH_GAIN`` of the base's search-row error above the noise is scored as searched,
-    unpolished: a polish refines a minimum, it does not find one that explains much more."""
+    unpolished: a polish refines a minimum, it does not find one that explains much more.
+
+    ``warm``: the same effect's fit of the round before. The search is one local search from it instead of
+    the grid's, since an effect added beside one more keeps its basin (a resonance beside creep: 1.62 kHz
+    alone, 1.61 kHz beside it); only when a fit that came down to the gate before no longer does (its basin
+    took up the effect now chosen) is the grid searched afresh."""
     e = EFFECTS[name]
     own_all: list[Slot] = [(name, f) for f in fit_params(e, base.config, data)]
     own = [s for s in own_all if not s[1].polish_only]
@@ -341,7 +367,11 @@ def fit_effect(name: str, base: Twin, data: Dataset, refit: Sequence[str] = ()) 
     own_fun = residual(own, base.config)
     # promising: judged where the search ended, not where the polish took it (the polish works on all
     # fitting rows, so a parameter the search rows confound with a held one may move off their minimum)
-    best, promising = search_unit(own_fun, [f for _, f in own], gate=gate)
+    axes = [f for _, f in own]
+    start = None if warm is None else np.array([_unit(f, warm.params[f.name]) for f in axes])
+    best, promising = search_unit(own_fun, axes, gate=gate, start=start)
+    if warm is not None and warm.promising and not promising:
+        best, promising = search_unit(own_fun, axes, gate=gate)
     slots = own + extra + held
     x = np.r_[best, unit_coordinates(base.config, extra + held)]
     if (held or extra) and promising:
@@ -364,8 +394,9 @@ def fit_effect(name: str, base: Twin, data: Dataset, refit: Sequence[str] = ()) 
     tw = fitted_twin(base, cfg, sol)
     section = getattr(tw.config, name)
     params = {f.name: float(getattr(section, f.name)) for f in e.fit}
+    n_params = len(own_all) + len(linear_effects_of([name]))
     return CandidateFit(
-        name, tw, params, len(own_all) + len(linear_effects_of([name])), sol.sse, derived=derived_of(name, tw)
+        name, tw, params, n_params, sol.sse, derived=derived_of(name, tw), promising=promising
     )
 
 

@@ -29,7 +29,8 @@
    - a second (third) effect is tried while the gap that remains is still significant (above the noise
      floor as the structural gap must be: however small a share of the first effect's it is), each
      candidate fitted *jointly* with the effects chosen so far (theirs refitted with its own,
-     :func:`rtloop.diagnose.fit.fit_effect`), and added when it closes a significant share of what remains,
+     :func:`rtloop.diagnose.fit.fit_effect`; its search starting where its fit of the round before
+     ended), and added when it closes a significant share of what remains,
      judged by the same rule and penalty against the twin with the effects chosen so far. Before the
      next round its joint fit is completed; an effect that, so completed, no longer passes the rule is
      dropped again. The chosen effects are reported in order, each with what it closed.

@@ -45,7 +45,11 @@ def grid_points(p: FitParam) -> int:
 
 
 def search_unit(
-    fun: Residual, params: Sequence[FitParam], starts: int = 3, gate: float | None = None
+    fun: Residual,
+    params: Sequence[FitParam],
+    starts: int = 3,
+    gate: float | None = None,
+    start: FloatArray | None = None,
 ) -> tuple[FloatArray, bool]:
     """The minimiser of the residual ``fun`` over the unit box of ``params``: a grid on the search rows,
     local searches (Brent in one dimension, bounded Nelder–Mead in more) from the best ``starts`` grid
@@ -54,16 +58,35 @@ def search_unit(
     projection's residual is smooth near its minimum, which is steep (a fraction of a percent off in a
     bandwidth already leaves several times the noise). ``gate``: skip the polish unless the search-row
     error came down to it. Returns the point and whether the search came down to ``gate`` (judged before
-    the polish, which moves on all fitting rows and may leave the search rows' minimum)."""
+    the polish, which moves on all fitting rows and may leave the search rows' minimum). ``start``: a
+    point known to lie in the minimum's basin (the same effect's fit of the round before): one local search
+    from it replaces the grid and its other starts."""
     k = len(params)
     f = sse_of(fun)
     if k == 0:
         return np.zeros(0), gate is None or f(np.zeros(0), True) <= gate
     sizes = [grid_points(p) for p in params] if k < 3 else [3] * k
+    steps = np.array([1.0 / (n - 1) for n in sizes])
+    if start is not None:
+        chosen = [np.clip(np.asarray(start, dtype=float), 0.0, 1.0)]
+    else:
+        chosen = _grid_starts(f, sizes, steps, starts)
+    if not chosen:
+        return np.zeros(k), False
+    local = [_local(f, c, 0.5 * steps, True, k) for c in chosen]
+    best = min(local, key=lambda x: f(x, True))
+    if gate is not None and not f(best, True) <= gate:
+        return best, False  # a candidate that explains little on the search rows is not worth the polish
+    return polish(fun, f, best), True
+
+
+def _grid_starts(f: Objective, sizes: Sequence[int], steps: FloatArray, starts: int) -> list[FloatArray]:
+    """The best ``starts`` points of the grid of ``sizes`` points per axis on the search rows that lie in
+    different basins (more than 1.5 grid steps apart)."""
+    k = len(sizes)
     axes = [np.linspace(0.0, 1.0, n) for n in sizes]
     grid = np.array(np.meshgrid(*axes, indexing="ij")).reshape(k, -1).T
     vals = np.array([f(g, True) for g in grid])
-    steps = np.array([1.0 / (n - 1) for n in sizes])
     chosen: list[FloatArray] = []
     for i in np.argsort(vals):
         if not math.isfinite(vals[i]):
@@ -72,13 +95,7 @@ def search_unit(
             chosen.append(grid[i])
         if len(chosen) >= starts:
             break
-    if not chosen:
-        return grid[0], False
-    local = [_local(f, c, 0.5 * steps, True, k) for c in chosen]
-    best = min(local, key=lambda x: f(x, True))
-    if gate is not None and not f(best, True) <= gate:
-        return best, False  # a candidate that explains little on the search rows is not worth the polish
-    return polish(fun, f, best), True
+    return chosen
 
 
 def polish(fun: Residual, f: Objective, x0: FloatArray) -> FloatArray:

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from rtloop.diagnose.dataset import Dataset, make_dataset
-from rtloop.diagnose.fit import CandidateFit, Scored, fit_effect, score
+from rtloop.diagnose.fit import CandidateFit, Scored, Warm, fit_effect, score
 from rtloop.diagnose.memo import forget
 from rtloop.diagnose.replay import Hold
 from rtloop.diagnose.twin import Twin
@@ -67,12 +67,13 @@ def dataset_of(recipe: DataRecipe) -> Dataset:
 
 
 def _fit_and_score(
-    name: str, base: Twin, data: Dataset | DataRecipe, refit: Sequence[str] = ()
+    name: str, base: Twin, data: Dataset | DataRecipe, refit: Sequence[str] = (), warm: Warm | None = None
 ) -> tuple[CandidateFit, Scored]:
-    """One candidate fitted on ``base`` jointly with the effects ``refit`` chosen before, and scored (a
-    task: it carries everything it needs — the data itself, or the recipe to rebuild it)."""
+    """One candidate fitted on ``base`` jointly with the effects ``refit`` chosen before (its search started
+    at ``warm``, its fit of the round before), and scored (a task: it carries everything it needs — the
+    data itself, or the recipe to rebuild it)."""
     ds = dataset_of(data) if isinstance(data, DataRecipe) else data
-    cf = fit_effect(name, base, ds, refit)
+    cf = fit_effect(name, base, ds, refit, warm)
     return cf, score(cf.twin, ds)
 
 
@@ -84,19 +85,21 @@ def candidate_round(
     bar: Any,
     recipe: DataRecipe,
     refit: list[str],
+    warm: dict[str, Warm] | None = None,
 ) -> list[tuple[CandidateFit, Scored]]:
     """Every candidate of a round fitted on ``base`` jointly with the effects ``refit`` chosen before, and
     scored, on ``pool`` when there is one (the tasks carry ``recipe``, the data's recipe); the results in
-    the order of ``names``."""
+    the order of ``names``. ``warm``: each candidate's fit of the round before, where its search starts."""
+    warm = warm or {}
     if pool is None:
         out = []
         for n in names:
-            out.append(_fit_and_score(n, base, data, refit))
+            out.append(_fit_and_score(n, base, data, refit, warm.get(n)))
             bar.update(1)
         return out
     # the costliest fits first, so that the workers finish together; the answers in the order of names
     order = sorted(names, key=lambda n: COST_RANK.index(n) if n in COST_RANK else len(COST_RANK))
-    futures = {n: pool.submit(_fit_and_score, n, base, recipe, refit) for n in order}
+    futures = {n: pool.submit(_fit_and_score, n, base, recipe, refit, warm.get(n)) for n in order}
     for fut in as_completed(futures.values()):
         fut.result()
         bar.update(1)
