@@ -90,7 +90,8 @@ def solve(
     root = data
     if coarse:
         data = root.coarse(config.internal_step_s)
-        # not validated: the resonance's rule of steps per period is the fine twin's (see FINE_SEARCH)
+        # not validated: a resonance's rule of steps per period is the fine twin's; its own search stays
+        # fine (FINE_SEARCH), and beside one the shift takes up what the coarse mode misses (FINE_BESIDE)
         config = config.model_copy(update={"internal_step_s": SEARCH_COARSE * config.internal_step_s})
     load_path = data.has_load and (model is None or model.h2 is None)
     td = TwinDesign(config, model, linear_effects, shape, load_path)
