@@ -4,6 +4,8 @@ before no longer does, and the chain hands each round's fits to the next."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -51,15 +53,16 @@ def delay_data():  # type: ignore[no-untyped-def]
     return tw, make_dataset(_record("sensor_delay", load=False), tw.config.internal_step_s, HOLD)
 
 
-def _counted(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+def _counted(monkeypatch: pytest.MonkeyPatch, name: str = "solve") -> list[int]:
+    """The calls of ``rtloop.diagnose.fit``'s ``name``, one entry each."""
     calls: list[int] = []
-    real = F.solve
+    real = getattr(F, name)
 
-    def counting(*a: object, **k: object) -> F.Solution:
+    def counting(*a: object, **k: object) -> object:
         calls.append(1)
-        return real(*a, **k)  # type: ignore[arg-type]
+        return real(*a, **k)
 
-    monkeypatch.setattr(F, "solve", counting)
+    monkeypatch.setattr(F, name, counting)
     return calls
 
 
@@ -93,3 +96,38 @@ def test_an_unpromising_start_is_not_searched_afresh(delay_data, monkeypatch) ->
     fit = fit_effect("sensor_delay", tw, data, warm=Warm({"delay_s": 40.0 * DELAY}, False))
     assert not fit.promising
     assert len(calls) < 20
+
+
+def test_a_refit_of_a_complete_fit_stops_after_one_pass(delay_data, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """A first pass that lowers the error by less than ``REFIT_GAIN`` finds the effect complete: no second."""
+    tw, data = delay_data
+    cold = fit_effect("sensor_delay", tw, data)
+    polished = _counted(monkeypatch, "polish")
+    _, sse = F.refit_effects(cold.twin, ["sensor_delay"], data)
+    assert len(polished) == 1
+    assert sse <= cold.sse * (1.0 + 1e-9)
+
+
+def test_a_refit_far_from_its_minimum_goes_on_while_a_pass_lowers_the_error(delay_data, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    tw, data = delay_data
+    cold = fit_effect("sensor_delay", tw, data)
+    cfg = cold.twin.config
+    late = cfg.sensor_delay.model_copy(update={"delay_s": 1.3 * DELAY})
+    off = cfg.model_copy(update={"sensor_delay": late})
+    far = dataclasses.replace(cold.twin, config=off)
+    polished = _counted(monkeypatch, "polish")
+    refitted, sse = F.refit_effects(far, ["sensor_delay"], data)
+    assert F.is_bouc_wen(cfg) and len(polished) >= 2  # the first pass lowered it by far more than 1 %
+    assert refitted.config.sensor_delay.delay_s == pytest.approx(DELAY, rel=0.08)
+    assert sse <= cold.sse * 1.01
+
+
+def test_a_round_dispatches_the_tasks_that_took_longest_the_round_before_first() -> None:
+    from rtloop.diagnose.tasks import COST_RANK, dispatch_order
+
+    names = ["sensor_delay", "resonance", "creep", "thermal_drift"]
+    assert dispatch_order(names, {}) == sorted(names, key=COST_RANK.index)  # round 1: the static rank
+    timed = {n: Warm({}, True, s) for n, s in zip(names, (1.0, 25.0, 3.0, 2.0), strict=True)}
+    assert dispatch_order(names, timed) == ["resonance", "creep", "thermal_drift", "sensor_delay"]
+    del timed["sensor_delay"]  # not timed before: first, its cost unknown
+    assert dispatch_order(names, timed)[0] == "sensor_delay"

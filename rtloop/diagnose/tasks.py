@@ -4,6 +4,8 @@ answer is the same on whichever executor runs it (a local pool or Dask, :mod:`rt
 
 from __future__ import annotations
 
+import math
+import time
 from collections.abc import Sequence
 from concurrent.futures import Executor, as_completed
 from dataclasses import dataclass
@@ -72,9 +74,21 @@ def _fit_and_score(
     """One candidate fitted on ``base`` jointly with the effects ``refit`` chosen before (its search started
     at ``warm``, its fit of the round before), and scored (a task: it carries everything it needs — the
     data itself, or the recipe to rebuild it)."""
+    t0 = time.perf_counter()
     ds = dataset_of(data) if isinstance(data, DataRecipe) else data
     cf = fit_effect(name, base, ds, refit, warm)
-    return cf, score(cf.twin, ds)
+    scored = score(cf.twin, ds)
+    cf.seconds = time.perf_counter() - t0
+    return cf, scored
+
+
+def dispatch_order(names: Sequence[str], warm: dict[str, Warm]) -> list[str]:
+    """``names`` with the costliest fits first, so that the workers finish together: by how long each
+    task took the round before (``warm``; why: a resonance searched beside creep took 25 s of a round's
+    27, the others 2–5 s, whatever ``COST_RANK`` says of the first round), then by ``COST_RANK``; a
+    candidate not timed before goes first."""
+    ranked = sorted(names, key=lambda n: COST_RANK.index(n) if n in COST_RANK else len(COST_RANK))
+    return sorted(ranked, key=lambda n: -warm[n].seconds if n in warm and warm[n].seconds > 0 else -math.inf)
 
 
 def candidate_round(
@@ -97,8 +111,7 @@ def candidate_round(
             out.append(_fit_and_score(n, base, data, refit, warm.get(n)))
             bar.update(1)
         return out
-    # the costliest fits first, so that the workers finish together; the answers in the order of names
-    order = sorted(names, key=lambda n: COST_RANK.index(n) if n in COST_RANK else len(COST_RANK))
+    order = dispatch_order(names, warm)
     futures = {n: pool.submit(_fit_and_score, n, base, recipe, refit, warm.get(n)) for n in order}
     for fut in as_completed(futures.values()):
         fut.result()
