@@ -178,3 +178,6 @@ def test_a_search_that_passed_its_gate_says_so_after_a_polish_that_left_the_sear
     x, passed = search_unit(fun, [FitParam("p", 0.0, 1.0)], gate=1e-3)
     assert not passed  # a gate under the search rows' least error: not passed, and no polish
     assert x[0] == pytest.approx(0.3, abs=2e-2)
+    x, passed = search_unit(fun, [FitParam("p", 0.0, 1.0)], gate=1.0, polish_it=False)
+    assert passed  # passed, its polish left to the caller's joint one: the search rows' minimum
+    assert x[0] == pytest.approx(0.3, abs=2e-2)

@@ -317,7 +317,8 @@ def fit_effect(
     part: its nonlinear parameters searched (a ``polish_only`` one held meanwhile), the linear one solved.
     ``refit``: effects already in ``base`` (chosen before) refitted jointly with it: the candidate is
     searched with theirs held, then all of them are polished together and every linear parameter is
-    solved.
+    solved. Its search's point is not polished alone first (why: a resonance beside creep spent 20 of its
+    75 solves, about 6 s of a 25 s round, on a polish the joint one then redid).
 
     A Bouc–Wen twin's loop shape is converged after the search; when that moves β or γ by
     ``SHAPE_MOVED`` of β or more (a calibration that bent the loop to absorb the effect) and the candidate
@@ -374,12 +375,13 @@ def fit_effect(
     # fitting rows, so a parameter the search rows confound with a held one may move off their minimum)
     axes = [f for _, f in own]
     start = None if warm is None else np.array([_unit(f, warm.params[f.name]) for f in axes])
-    best, promising = search_unit(own_fun, axes, gate=gate, start=start)
+    joint = bool(held or extra)
+    best, promising = search_unit(own_fun, axes, gate=gate, start=start, polish_it=not joint)
     if warm is not None and warm.promising and not promising:
-        best, promising = search_unit(own_fun, axes, gate=gate)
+        best, promising = search_unit(own_fun, axes, gate=gate, polish_it=not joint)
     slots = own + extra + held
     x = np.r_[best, unit_coordinates(base.config, extra + held)]
-    if (held or extra) and promising:
+    if joint and promising:
         fun = residual(slots, base.config)
         x = polish(fun, sse_of(fun), x)
     cfg = configured(base.config, slots, x)

@@ -50,6 +50,7 @@ def search_unit(
     starts: int = 3,
     gate: float | None = None,
     start: FloatArray | None = None,
+    polish_it: bool = True,
 ) -> tuple[FloatArray, bool]:
     """The minimiser of the residual ``fun`` over the unit box of ``params``: a grid on the search rows,
     local searches (Brent in one dimension, bounded Nelder–Mead in more) from the best ``starts`` grid
@@ -60,7 +61,9 @@ def search_unit(
     error came down to it. Returns the point and whether the search came down to ``gate`` (judged before
     the polish, which moves on all fitting rows and may leave the search rows' minimum). ``start``: a
     point known to lie in the minimum's basin (the same effect's fit of the round before): one local search
-    from it replaces the grid and its other starts."""
+    from it replaces the grid and its other starts. ``polish_it=False``: the caller polishes the point
+    jointly with more parameters, which supersedes a polish of these alone (:func:`rtloop.diagnose.fit.
+    fit_effect` beside the effects chosen before)."""
     k = len(params)
     f = sse_of(fun)
     if k == 0:
@@ -77,7 +80,7 @@ def search_unit(
     best = min(local, key=lambda x: f(x, True))
     if gate is not None and not f(best, True) <= gate:
         return best, False  # a candidate that explains little on the search rows is not worth the polish
-    return polish(fun, f, best), True
+    return (polish(fun, f, best) if polish_it else best), True
 
 
 def _grid_starts(f: Objective, sizes: Sequence[int], steps: FloatArray, starts: int) -> list[FloatArray]:
