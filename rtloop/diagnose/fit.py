@@ -317,8 +317,9 @@ def fit_effect(
     part: its nonlinear parameters searched (a ``polish_only`` one held meanwhile), the linear one solved.
     ``refit``: effects already in ``base`` (chosen before) refitted jointly with it: the candidate is
     searched with theirs held, then all of them are polished together and every linear parameter is
-    solved. Its search's point is not polished alone first (why: a resonance beside creep spent 20 of its
-    75 solves, about 6 s of a 25 s round, on a polish the joint one then redid).
+    solved. With ``refit`` or a ``polish_only`` parameter, its search's point is polished only jointly,
+    not alone first (why: a resonance beside creep spent 20 of its 75 solves, about 6 s of a 25 s round,
+    on a polish the joint one then redid).
 
     A Bouc–Wen twin's loop shape is converged after the search; when that moves β or γ by
     ``SHAPE_MOVED`` of β or more (a calibration that bent the loop to absorb the effect) and the candidate
