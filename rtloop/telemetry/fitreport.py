@@ -10,7 +10,6 @@ extra) is imported only when a report is written.
 
 from __future__ import annotations
 
-import html
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,7 +18,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from rtloop.telemetry.report import pyplot, report_folder
+from rtloop.telemetry.report import pyplot, report_folder, write_index
 
 FloatArray = NDArray[np.float64]
 FIT_PLOTS = ("loop", "residual_time", "residual_u", "branches")
@@ -230,27 +229,5 @@ def write_fit_report(
                 f"max |e| {f['max_abs_um']:.4g} µm",
             )
         )
-    body = "\n".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>" for k, v in table)
-    imgs = "\n".join(
-        f'<figure><img src="{n}.png" alt="{n}"><figcaption>{n}</figcaption></figure>' for n in FIT_PLOTS
-    )
-    page = f"""<!doctype html>
-<html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title>
-<style>
-body {{ font-family: sans-serif; margin: 1.5em; max-width: 1000px; }}
-table {{ border-collapse: collapse; margin-bottom: 1em; }}
-th, td {{ text-align: left; padding: 2px 10px; border-bottom: 1px solid #ddd; font-size: 0.9em; }}
-figure {{ margin: 0.5em 0; }} img {{ max-width: 100%; }}
-figcaption {{ font-size: 0.8em; color: #555; }}
-</style></head><body>
-<h1>{html.escape(title)}</h1>
-<table>
-{body}
-</table>
-{imgs}
-</body></html>
-"""
-    index = out / "index.html"
-    index.write_text(page, encoding="utf-8")
-    files.append(index)
+    files.append(write_index(out, title, title, table, FIT_PLOTS))
     return files

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import html
 import math
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +56,36 @@ def report_folder(path: str | Path) -> Path:
             str(out), None, f"cannot create the report folder ({exc.strerror or exc})"
         ) from None
     return out
+
+
+def write_index(
+    out: Path, title: str, heading: str, rows: Iterable[tuple[str, str]], figures: Iterable[str]
+) -> Path:
+    """``out/index.html``: a table of (label, value) ``rows`` and each ``figures`` name's ``NAME.png`` below
+    it, with a caption; the page a run report and a fit report share."""
+    body = "\n".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>" for k, v in rows)
+    imgs = "\n".join(
+        f'<figure><img src="{n}.png" alt="{n}"><figcaption>{n}</figcaption></figure>' for n in figures
+    )
+    page = f"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title>
+<style>
+body {{ font-family: sans-serif; margin: 1.5em; max-width: 1000px; }}
+table {{ border-collapse: collapse; margin-bottom: 1em; }}
+th, td {{ text-align: left; padding: 2px 10px; border-bottom: 1px solid #ddd; font-size: 0.9em; }}
+figure {{ margin: 0.5em 0; }} img {{ max-width: 100%; }}
+figcaption {{ font-size: 0.8em; color: #555; }}
+</style></head><body>
+<h1>{html.escape(heading)}</h1>
+<table>
+{body}
+</table>
+{imgs}
+</body></html>
+"""
+    index = out / "index.html"
+    index.write_text(page, encoding="utf-8")
+    return index
 
 
 def _fmt(v: Any, unit: str = "") -> str:
@@ -225,31 +256,6 @@ def write_report(rec: Table | Recording, out_dir: str | Path) -> list[Path]:
         ax.legend(loc="upper right", fontsize=8)
         save(fig, "latency")
 
-    rows = "\n".join(
-        f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>" for k, v in summary_rows(rec)
-    )
-    imgs = "\n".join(
-        f'<figure><img src="{name}.png" alt="{name}"><figcaption>{name}</figcaption></figure>'
-        for name in drawn
-    )
-    name = html.escape(Path(rec.source).name)
-    page = f"""<!doctype html>
-<html lang="en"><head><meta charset="utf-8"><title>rtloop report — {name}</title>
-<style>
-body {{ font-family: sans-serif; margin: 1.5em; max-width: 1000px; }}
-table {{ border-collapse: collapse; margin-bottom: 1em; }}
-th, td {{ text-align: left; padding: 2px 10px; border-bottom: 1px solid #ddd; font-size: 0.9em; }}
-figure {{ margin: 0.5em 0; }} img {{ max-width: 100%; }}
-figcaption {{ font-size: 0.8em; color: #555; }}
-</style></head><body>
-<h1>rtloop run report</h1>
-<table>
-{rows}
-</table>
-{imgs}
-</body></html>
-"""
-    index = out / "index.html"
-    index.write_text(page, encoding="utf-8")
-    files.append(index)
+    name = Path(rec.source).name
+    files.append(write_index(out, f"rtloop report — {name}", "rtloop run report", summary_rows(rec), drawn))
     return files
