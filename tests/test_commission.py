@@ -41,8 +41,13 @@ def _check_outputs(out: Path) -> dict[str, object]:
 @pytest.mark.timeout(900)
 def test_commission_the_simulated_rig_end_to_end_and_resume(tmp_path: Path) -> None:
     out = tmp_path / "c"
-    r = run_cli("commission", str(CONFIGS / "sim.toml"), "--out", str(out), "--quick", "--json", timeout=900)
+    # --out relative to the working directory, not to the rig file's folder (the excitation tables the
+    # stages write there are played back by path)
+    r = run_cli(
+        "commission", str(CONFIGS / "sim.toml"), "--out", "c", "--quick", "--json", timeout=900, cwd=tmp_path
+    )
     assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["out"] == str(out.resolve())
     summary = json.loads(r.stdout)
     _check_outputs(out)
     assert summary["model_kind"] in ("pi", "rdpi", "crpi")

@@ -99,7 +99,9 @@ def commission(
     (``summary.json``, the object ``--json`` prints) and the exit status."""
     if start not in STAGES:
         raise BadInputError("--from", start, f"expected one of {', '.join(STAGES)}")
-    ctx = Context(Path(rig_path), list(overrides or []), Path(out), quick, workers, progress)
+    # the output folder as the user named it from here: the stages write tables there that rig files
+    # elsewhere name by path, which a relative path would resolve against the rig file's folder
+    ctx = Context(Path(rig_path), list(overrides or []), Path(out).resolve(), quick, workers, progress)
     ctx.rig()  # a bad rig file or --set is bad input before anything moves
     try:
         ctx.out.mkdir(parents=True, exist_ok=True)
