@@ -222,6 +222,17 @@ class ControllerConfig(Section):
     load_compensation: Literal["auto", "compliance", "none"] = Field(
         "auto", description="add F/k_s to H: auto = when the model has no load branch"
     )
+    repetitive: Literal["off", "reference"] = Field(
+        "off",
+        description="quasistatic preset: a repetitive correction of H learnt over the periods of a "
+        "periodic reference (sine, triangle), the error the model leaves at its harmonics; not in the paper",
+    )
+    repetitive_gain: float = Field(
+        0.5, gt=0.0, le=1.0, description="repetitive correction: the share of a period's error it learns"
+    )
+    repetitive_max_um: float = Field(
+        5.0, gt=0.0, le=100.0, description="repetitive correction: the bound of its output (µm)"
+    )
     reference_model: ReferenceModelConfig = Field(default_factory=ReferenceModelConfig)
     kp_v_per_um: float = Field(0.0, description="PID proportional gain (V/µm)")
     ki_v_per_um_s: float = Field(0.0, description="PID integral gain (V/(µm·s))")
@@ -235,6 +246,10 @@ class ControllerConfig(Section):
             raise ValueError(
                 f"delay_compensation = {self.delay_compensation!r} needs preset = 'quasistatic' (the law "
                 f"that integrates the error), not {self.preset!r}"
+            )
+        if self.repetitive != "off" and self.preset != "quasistatic":
+            raise ValueError(
+                f"repetitive = {self.repetitive!r} needs preset = 'quasistatic', not {self.preset!r}"
             )
         return self
 

@@ -58,6 +58,8 @@ def _same_run(runs: dict[str, tuple[dict[str, Any], int, Any]]) -> None:
         ["reference.kind='triangle'"],
         ["controller.delay_filter_s=1.5e-4"],  # the default rig's delay compensation, its lead filtered
         ["controller.delay_compensation='none'"],  # the paper's law alone
+        # the repetitive correction: the sine repeats from 0.22 s (after its fade-in), learns from 0.24 s
+        ["controller.repetitive='reference'", "reference.freq_hz=50.0", "loop.duration_s=0.6"],
     ],
 )
 def test_same_run_on_both_paths(tmp_path: Path, extra: list[str]) -> None:

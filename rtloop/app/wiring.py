@@ -6,7 +6,7 @@ the same way.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from drivers.base import DriverContext
 from rtloop.config import ControllerConfig, Rig
@@ -52,8 +52,17 @@ def build_driver(rig: Rig, clock: Clock) -> Driver:
     return cls(rig.driver_settings, driver_context(rig, clock))
 
 
-def mrac_settings(cfg: ControllerConfig, period_s: float, u_min_v: float, u_max_v: float) -> MracSettings:
-    """The MRAC/feedforward settings of a ``[controller]`` section."""
+def reference_period_s(spec: Any) -> float:
+    """The period (s) of a periodic reference (``[reference]``: a sine or a triangle), 0 otherwise."""
+    kind = getattr(spec, "kind", None)
+    return 1.0 / float(spec.freq_hz) if kind in ("sine", "triangle") else 0.0
+
+
+def mrac_settings(
+    cfg: ControllerConfig, period_s: float, u_min_v: float, u_max_v: float, reference_period: float = 0.0
+) -> MracSettings:
+    """The MRAC/feedforward settings of a ``[controller]`` section; ``reference_period`` (s) is the
+    period of the rig's reference, which the repetitive correction learns over (0: not periodic)."""
     from rtloop.control.mrac import MracSettings
 
     rm = cfg.reference_model
@@ -79,13 +88,22 @@ def mrac_settings(cfg: ControllerConfig, period_s: float, u_min_v: float, u_max_
         delay_lag_s=cfg.delay_lag_s,
         delay_filter_s=cfg.delay_filter_s,
         delay_filter_taps=cfg.delay_filter_taps,
+        repetitive_period_s=reference_period if cfg.repetitive == "reference" else 0.0,
+        repetitive_gain=cfg.repetitive_gain,
+        repetitive_max_um=cfg.repetitive_max_um,
     )
 
 
 def controller_from(
-    cfg: ControllerConfig, model: HysteresisModel | None, period_s: float, u_min_v: float, u_max_v: float
+    cfg: ControllerConfig,
+    model: HysteresisModel | None,
+    period_s: float,
+    u_min_v: float,
+    u_max_v: float,
+    reference_period: float = 0.0,
 ) -> Controller:
-    """The controller ``cfg.kind`` names; ``model`` is required for ``mrac`` and ``feedforward``."""
+    """The controller ``cfg.kind`` names; ``model`` is required for ``mrac`` and ``feedforward``;
+    ``reference_period`` (s): the period of the rig's reference (0: not periodic)."""
     if cfg.kind == "pid":
         from rtloop.control.pid import PidController, PidSettings
 
@@ -105,7 +123,7 @@ def controller_from(
         raise ValueError(f"controller kind {cfg.kind!r} needs a hysteresis model (controller.model)")
     from rtloop.control.mrac import FeedforwardController, MracController
 
-    settings = mrac_settings(cfg, period_s, u_min_v, u_max_v)
+    settings = mrac_settings(cfg, period_s, u_min_v, u_max_v, reference_period)
     if cfg.kind == "feedforward":
         return FeedforwardController(model, settings)
     return MracController(model, settings)
@@ -131,6 +149,7 @@ def build_controllers(rig: Rig) -> dict[str, Controller]:
                 rig.config.loop.period_s,
                 safety.u_min_v,
                 safety.u_max_v,
+                reference_period_s(rig.config.reference),
             )
         except ValueError:
             continue  # a controller this rig's settings cannot make is not one to switch to
@@ -153,6 +172,13 @@ def build_controller(rig: Rig) -> Controller:
         )
     safety = rig.config.safety
     try:
-        return controller_from(cfg, model, rig.config.loop.period_s, safety.u_min_v, safety.u_max_v)
+        return controller_from(
+            cfg,
+            model,
+            rig.config.loop.period_s,
+            safety.u_min_v,
+            safety.u_max_v,
+            reference_period_s(rig.config.reference),
+        )
     except ValueError as exc:
         raise BadInputError(source, "controller", str(exc)) from None

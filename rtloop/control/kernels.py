@@ -41,7 +41,13 @@ C_SMITH = 17  # 1: delay compensation (a Smith predictor: an addition to the pap
 C_SP_DELAY = 18  # its delay τ_p (s): the model's input delay + half a period + delay_lag_s
 C_SP_TAUF = 19  # the low-pass (s) of the error in the correction's lead
 C_SP_AVG = 20  # 1: that error also averaged over the last two ticks (a zero at the Nyquist frequency)
-C_HEADER = 21
+C_RC_N = 21  # repetitive correction (not in the paper): the reference's period in ticks N (0: off)
+C_RC_GAIN = 22  # its learning gain g (0 < g ≤ 1)
+C_RC_LEAD = 23  # its lead m (ticks): the error of m ticks after a tick answers that tick's H
+C_RC_MAX = 24  # the bound of its output (µm)
+C_RC_TOL = 25  # the reference repeats when r(t) and r(t − N T) differ by at most this (µm)
+C_RC_O = 26  # where its rings begin in the state (the end of the correction history)
+C_HEADER = 27
 
 # controller state
 X_INIT, X_TPREV, X_XPREV, X_XDOT, X_I1, X_I2 = 0, 1, 2, 3, 4, 5
@@ -53,9 +59,13 @@ X_EP = 24  # the error the integrators take: e, or with delay compensation the p
 X_SP_I, X_SP_N = 25, 26  # the correction history's newest slot and its number of entries
 X_SP_EF = 27  # ê through the low-pass C_SP_TAUF (µm)
 X_SP_EPREV = 28  # the previous tick's ê (µm), for the two-tick average C_SP_AVG
-X_HEADER = 29
+X_RC = 29  # the repetitive correction added to H this tick (µm)
+X_RC_T0 = 30  # since when (s) the reference has repeated with the period N T
+X_HEADER = 31
 # after the header: the reference model's state and its scratch (2n), then the correction history of the
-# delay compensation: its times (s), then its values (µm), a ring of equal halves (none when it is off)
+# delay compensation: its times (s), then its values (µm), a ring of equal halves (none when it is off),
+# from ``cp[C_RC_O]`` the repetitive correction's three rings of equal length L, indexed by the tick
+# number round(t/T) mod L: its outputs (µm), the errors e (µm) and the references r (µm)
 
 
 @numba.njit(cache=True)
@@ -95,12 +105,12 @@ def trajectory_derivatives(cs: FloatArray, r: float, t: float) -> tuple[float, f
 
 
 @numba.njit(cache=True)
-def past_correction(cs: FloatArray, o: int, t: float, delay_s: float) -> float:
+def past_correction(cs: FloatArray, o: int, end: int, t: float, delay_s: float) -> float:
     """The applied correction c_a (µm) as it was ``delay_s`` before ``t``, from the history at ``cs[o:]``
-    of the ticks before this one: linear between the ticks around t − delay_s, the newest when the delay
-    is shorter than a tick (x cannot answer this tick's output yet), zero before the history begins (a
-    reset or a takeover: no correction had been applied)."""
-    n = (cs.shape[0] - o) // 2
+    of the ticks before this one (``cs[o:end]``): linear between the ticks around t − delay_s, the newest
+    when the delay is shorter than a tick (x cannot answer this tick's output yet), zero before the
+    history begins (a reset or a takeover: no correction had been applied)."""
+    n = (end - o) // 2
     filled = int(cs[X_SP_N])
     if n < 1 or filled < 1:
         return 0.0
@@ -119,9 +129,9 @@ def past_correction(cs: FloatArray, o: int, t: float, delay_s: float) -> float:
 
 
 @numba.njit(cache=True)
-def push_correction(cs: FloatArray, o: int, t: float, c: float) -> None:
-    """Record this tick's applied correction ``c`` (µm) at time ``t`` (s) in the history at ``cs[o:]``."""
-    n = (cs.shape[0] - o) // 2
+def push_correction(cs: FloatArray, o: int, end: int, t: float, c: float) -> None:
+    """Record this tick's applied correction ``c`` (µm) at time ``t`` (s) in the history at ``cs[o:end]``."""
+    n = (end - o) // 2
     if n < 1:
         return
     i = (int(cs[X_SP_I]) + 1) % n
@@ -130,6 +140,68 @@ def push_correction(cs: FloatArray, o: int, t: float, c: float) -> None:
     cs[X_SP_I] = i
     if cs[X_SP_N] < n:
         cs[X_SP_N] += 1.0
+
+
+@numba.njit(cache=True)
+def _ring_at(cs: FloatArray, o: int, L: int, q: float) -> float:
+    """The ring ``cs[o:o+L]`` at the fractional tick number ``q``: linear between the ticks around it."""
+    i0 = math.floor(q)
+    w = q - i0
+    j = int(i0) % L
+    return (1.0 - w) * cs[o + j] + w * cs[o + (j + 1) % L]
+
+
+@numba.njit(cache=True)
+def repetitive_correction(
+    cp: FloatArray, cs: FloatArray, r: float, e: float, t: float, first: bool
+) -> tuple[float, float]:
+    """The repetitive correction q (µm) of the reference, for a reference of period N T (not in the
+    paper): the loop tracks x_m + q, and q is learnt over the periods from the tracking error
+    e = x − x_m (µm) of the period before at the same phase,
+
+        q(t) = Q[q(t − N T) − g e(t − N T)],   Q = (z⁻¹ + 2 + z)/4 about t − N T,
+
+    zero-phase, so that it does not learn above a quarter of the loop rate. It is computed m = C_RC_LEAD
+    ticks ahead (the feedforward leads x_m + q by the loop's delay, as it leads x_m). Returns q(t) and
+    q(t + m T). It learns once the reference has repeated for a whole period (|r − r(· − N T)| ≤ C_RC_TOL
+    plus the interpolation's error at every tick since t − N T: one tick is not enough, a sine fading in
+    about its offset passes at each zero crossing), so never from the error of a start or of a change of
+    reference; until then the q it schedules is 0 (a new reference is learnt afresh). Not while the last
+    output was at a voltage limit; |q| ≤ C_RC_MAX."""
+    T = cp[C_T]
+    N = cp[C_RC_N]
+    m = cp[C_RC_LEAD]
+    o = int(cp[C_RC_O])
+    L = (cs.shape[0] - o) // 3
+    o_e = o + L
+    o_r = o + 2 * L
+    jt = math.floor(t / T + 0.5)
+    cs[o_e + int(jt) % L] = e
+    # r(t − N T) is interpolated between ticks i and i + 1 when N is fractional, off by up to a quarter of
+    # the reference's second differences there (an eighth of one for a sine; a triangle's corner between
+    # them splits its change of slope over the two): that much more is allowed, so a fast sine or a
+    # triangle still repeats
+    i = math.floor(jt - N)
+    r0, r1, r2 = cs[o_r + (i - 1) % L], cs[o_r + i % L], cs[o_r + (i + 1) % L]
+    r3 = cs[o_r + (i + 2) % L]
+    tol = cp[C_RC_TOL] + 0.25 * (abs(r2 - 2.0 * r1 + r0) + abs(r3 - 2.0 * r2 + r1))
+    if first or abs(r - _ring_at(cs, o_r, L, jt - N)) > tol:
+        cs[X_RC_T0] = t
+    q = 0.0
+    if t - cs[X_RC_T0] >= N * T:
+        u = cs[X_U]
+        g = 0.0 if (u >= cp[C_UMAX] or u <= cp[C_UMIN]) else cp[C_RC_GAIN]
+        p = jt + m - N
+        for d in range(-1, 2):
+            w = 0.5 if d == 0 else 0.25
+            q += w * (_ring_at(cs, o, L, p + d) - g * _ring_at(cs, o_e, L, p + d))
+        lim = cp[C_RC_MAX]
+        q = min(max(q, -lim), lim)
+    cs[o_r + int(jt) % L] = r
+    cs[o + int(jt + m) % L] = q
+    q_now = cs[o + int(jt) % L]
+    cs[X_RC] = q_now
+    return q_now, q
 
 
 @numba.njit(cache=True)
@@ -213,6 +285,12 @@ def mrac_step(
         # x_m(t + τ) ≈ x_m + τ ẋ_m + τ²/2 ẍ_m leads the target by the rig's delay τ.
         lead = cp[C_LEAD]
         H_ff = xm + lead * xmd + 0.5 * lead * lead * xmdd + comp
+        if cp[C_RC_N] > 0.0:
+            # the repetitive correction (not in the paper): the loop tracks x_m + q, the feedforward
+            # leads by q's value m ticks ahead, and e stays the tracking error x − x_m
+            q_now, q_ahead = repetitive_correction(cp, cs, r, e, t, first)
+            H_ff += q_ahead
+            ei = e - q_now
         if cp[C_SMITH] > 0.5:
             # delay compensation (not in the paper; see rtloop.control.mrac): x(t) answers the correction
             # applied τ_p ago, so the integrators take the error of the undelayed design model,
@@ -222,7 +300,7 @@ def mrac_step(
             o_sp = o_xr + 2 * n
             tau_p = cp[C_SP_DELAY]
             c = (k + s) * cs[X_I1] + (1.0 + k * s) * cs[X_I2]
-            ei = e - c + past_correction(cs, o_sp, t, tau_p)
+            ei = ei - c + past_correction(cs, o_sp, int(cp[C_RC_O]), t, tau_p)
             tf = cp[C_SP_TAUF]
             a = math.exp(-dt / tf) if (tf > 0.0 and not first) else 0.0
             # the two-tick average (1 + z⁻¹)/2 has a zero at the Nyquist frequency, where a resonance
@@ -231,7 +309,7 @@ def mrac_step(
             cs[X_SP_EPREV] = ei
             cs[X_SP_EF] = a * cs[X_SP_EF] + (1.0 - a) * el
             ca = c + tau_p * ((k + s) * cs[X_SP_EF] + (1.0 + k * s) * cs[X_I1])
-            push_correction(cs, o_sp, t, ca)
+            push_correction(cs, o_sp, int(cp[C_RC_O]), t, ca)
             H = H_ff - ca
         else:
             H = H_ff - (k + s) * cs[X_I1] - (1.0 + k * s) * cs[X_I2]

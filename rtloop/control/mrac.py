@@ -48,6 +48,20 @@ delay (a disturbance d on x gives ê = d − c whatever τ_p, and x − x_m = d 
 law is bit for bit the one above. History: the applied corrections of the last τ_p (a ring in the state,
 linear between ticks); retuning k, s rescales ∬ê so that c is kept.
 
+Repetitive correction (``repetitive = "reference"``; not in the paper): for a periodic reference (a sine
+or a triangle; period N T, N ticks) the quasistatic law tracks x_m + q, where q learns over the periods
+the error the model leaves at the reference's harmonics, q(t) = Q[q(t − N T) − g e(t − N T)] with
+e = x − x_m and Q = (z⁻¹ + 2 + z)/4 zero-phase about t − N T, and the feedforward leads by q's value m
+ticks ahead (m: τ_p with the delay compensation, else the feedforward's lead τ, in ticks). Its
+harmonics 5–11 at 100 Hz lie past the integrators' bandwidth, where behind the loop's delay any feedback
+amplifies them (|1 − e^{−jωτ_p}| > 1 above 1/(6τ_p)); a correction from the period before at the same
+phase does not need the bandwidth. It learns once the reference has repeated for a whole period
+(r(t) = r(t − N T) within ``repetitive_tol_um`` and the interpolation's error at every tick of it; until
+then it schedules 0, so the error of a start is never learnt, a live change of reference is learnt
+afresh, and one of another period never) and not while the output is at a voltage limit;
+|q| ≤ ``repetitive_max_um``.
+With it off the law is bit for bit the one above.
+
 The rate-dependent inverse weights (27)–(29) are taken "at the current rate": by default the rate of the
 planned voltage, i.e. of a second inverse that follows the feedforward target alone (``inverse_rate =
 "planned"``); with ``"output"`` the rate of the voltage actually sent. The first keeps the feedback out of
@@ -115,6 +129,10 @@ class MracSettings:
     delay_lag_s: float = 0.0
     delay_filter_s: float = 0.0
     delay_filter_taps: int = 1
+    repetitive_period_s: float = 0.0
+    repetitive_gain: float = 0.5
+    repetitive_max_um: float = 5.0
+    repetitive_tol_um: float = 0.05
 
 
 class MracController:
@@ -132,6 +150,19 @@ class MracController:
         smith = st.delay_compensation != "none"
         if smith and st.preset not in ("quasistatic", "feedforward"):
             raise ValueError("delay compensation is for the quasistatic preset (the law that integrates e)")
+        # the repetitive correction: its lead is the loop's delay in ticks, the delay compensation's τ_p
+        # when it is on (tuned with it), else the feedforward's lead; it needs a period longer than that
+        # lead and the filter's tap after it
+        rc_n = st.repetitive_period_s / st.period_s if st.preset == "quasistatic" else 0.0
+        rc_delay = model.input_delay_s + 0.5 * st.period_s + (st.delay_lag_s if smith else st.lag_s)
+        rc_lead = max(0, round(rc_delay / st.period_s))
+        if rc_n > 0.0 and rc_n < rc_lead + 3:
+            raise ValueError(
+                f"repetitive correction: a period of {st.repetitive_period_s:g} s is under {rc_lead + 3} "
+                f"ticks (the loop's delay and the filter's tap)"
+            )
+        if rc_n > 0.0 and not 0.0 < st.repetitive_gain <= 1.0:
+            raise ValueError(f"repetitive gain {st.repetitive_gain:g}: expected 0 < g <= 1")
         ref = discretise(st.num, st.den, st.period_s) if st.reference_kind == "transfer_function" else None
         n = ref.order if ref is not None else 0
         # the lead of the feedforward: the model's input delay (identified with the hysteresis), half a
@@ -153,6 +184,11 @@ class MracController:
         cp[CK.C_SP_DELAY] = max(0.0, model.input_delay_s + 0.5 * st.period_s + st.delay_lag_s)
         cp[CK.C_SP_TAUF] = st.delay_filter_s
         cp[CK.C_SP_AVG] = 1.0 if st.delay_filter_taps == 2 else 0.0
+        cp[CK.C_RC_N] = rc_n
+        cp[CK.C_RC_GAIN] = st.repetitive_gain
+        cp[CK.C_RC_LEAD] = rc_lead
+        cp[CK.C_RC_MAX] = st.repetitive_max_um
+        cp[CK.C_RC_TOL] = st.repetitive_tol_um
         cp[CK.C_REFKIND] = CK.REF_TRANSFER_FUNCTION if ref is not None else CK.REF_TRAJECTORY
         cp[CK.C_NREF] = n
         cp[CK.C_T] = st.period_s
@@ -172,7 +208,14 @@ class MracController:
         self._aux = np.concatenate([[model.input_delay_s], np.asarray(self._rest, dtype=np.float64)])
         # the applied correction's history of the delay compensation: its delay in ticks, and a margin
         n_hist = math.ceil(cp[CK.C_SP_DELAY] / st.period_s) + 3 if smith else 0
-        self._cs = np.zeros(CK.X_HEADER + 2 * self._n_ref + 2 * n_hist)
+        # and the repetitive correction's three rings (outputs, errors, references) of a period and the
+        # filter's taps: tick numbers down to j − N − 1 are read while j is written
+        # (sized from the period whether this preset uses them or not: the feedforward baseline keeps the
+        # MRAC's shapes, so that a switch between the two copies the state as it did without them)
+        rc_ticks = st.repetitive_period_s / st.period_s
+        n_rc = math.ceil(rc_ticks) + 4 if rc_ticks > 0.0 else 0
+        cp[CK.C_RC_O] = CK.X_HEADER + 2 * self._n_ref + 2 * n_hist
+        self._cs = np.zeros(CK.X_HEADER + 2 * self._n_ref + 2 * n_hist + 3 * n_rc)
         self._hp, self._hs = self.model.pack()
         self._hs_ff = self._hs.copy()
         self.reset()
