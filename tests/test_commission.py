@@ -60,6 +60,13 @@ def test_commission_the_simulated_rig_end_to_end_and_resume(tmp_path: Path) -> N
     for key in ("delay_lag_s", "delay_filter_s", "delay_filter_taps"):
         assert written[key] == tuned[key], key
     assert written["delay_filter_taps"] in (1, 2)
+    # verification ran the band with and without the repetitive correction; the rig has it when kept
+    ver = json.loads((out / "state.json").read_text())["stages"]["verify"]
+    assert len(ver["rows_repetitive"]) == len(ver["rows_without_repetitive"]) == len(freqs)
+    assert summary["repetitive"] == ver["repetitive"]
+    assert written.get("repetitive", "off") == ("reference" if ver["repetitive"] else "off")
+    chosen = ver["rows_repetitive"] if ver["repetitive"] else ver["rows_without_repetitive"]
+    assert [r["rmse_um"] for r in summary["verify"]] == [r["rmse_um"] for r in chosen]
     # identified with every branch slope bounded below (a well-conditioned inverse)
     fit = json.loads((out / "model.json").read_text())["fit"]
     assert fit["options"]["min_slope_fraction"] == 0.25

@@ -13,6 +13,8 @@
    load stack on its own multisine, a ±20 % margin), on the twin when there is one, else on the device;
 6. **verify** — closed-loop MRAC runs on the device, sines of the reference's size at frequencies across
    the band (none of them the paper's four), against half the paper's Table 2 interpolated in frequency;
+   then the same sines with the repetitive correction (``controller.repetitive``, not in the paper), kept
+   when it lowers the band's mean error and makes no sine more than 5 % worse;
 7. **write** — ``DIR/rig.toml`` (the effective rig: every ``--set``, the model, the gains, a comment on
    each value saying where it came from), ``DIR/model.json``, ``DIR/report.html``, ``DIR/summary.json``.
 
@@ -79,6 +81,7 @@ def _summary(ctx: Context, outcome: str, detail: str, seconds: float) -> dict[st
         out["gains"] = st.get("verify", {}).get("params", st["tune"]["params"])
     if "verify" in st:
         out["verify"] = st["verify"]["rows"]
+        out["repetitive"] = bool(st["verify"].get("repetitive", False))
     for name in ("rig", "report"):
         if "write" in st:
             out[name + "_file"] = st["write"][name]

@@ -179,7 +179,12 @@ def _figures(state: Mapping[str, Any], out: Path) -> dict[str, str]:
     if ver and ver.get("rows"):
         fig, ax = plt.subplots(figsize=(6, 3.5))
         f = [r["freq_hz"] for r in ver["rows"]]
-        ax.loglog(f, [r["rmse_um"] for r in ver["rows"]], "o-", label="MRAC, x − x_d")
+        plain = ver.get("rows_without_repetitive")
+        if ver.get("repetitive") and plain:
+            ax.loglog(f, [r["rmse_um"] for r in plain], "s:", label="MRAC without the repetitive correction")
+            ax.loglog(f, [r["rmse_um"] for r in ver["rows"]], "o-", label="MRAC with it (kept)")
+        else:
+            ax.loglog(f, [r["rmse_um"] for r in ver["rows"]], "o-", label="MRAC, x − x_d")
         ax.loglog(f, [r["half_paper_rmse_um"] for r in ver["rows"]], "k--", label="half the paper (interp.)")
         ax.set_xlabel("f (Hz)")
         ax.set_ylabel("RMSE (µm)")

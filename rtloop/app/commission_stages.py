@@ -438,7 +438,9 @@ BACKOFFS = 2
 twin lacks, a machine that cannot hold the loop's rate)."""
 
 
-def _verify_runs(ctx: Context, params: dict[str, float], freqs: list[float]) -> list[dict[str, Any]]:
+def _verify_runs(
+    ctx: Context, params: dict[str, Any], freqs: list[float], tag: str = ""
+) -> list[dict[str, Any]]:
     from rtloop.paperdata import half_table2_rmse
     from rtloop.telemetry.recording import read_recording
 
@@ -466,7 +468,7 @@ def _verify_runs(ctx: Context, params: dict[str, float], freqs: list[float]) -> 
         more = [f"loop.duration_s={dur!r}"]
         if ctx.rig().config.plant.load_actuator.enabled:
             more.append(f"plant.load_actuator.signal.freq_hz={f!r}")  # the load locked to x_d, as scored
-        rec = folder / f"sine-{f:g}hz.rtrec"
+        rec = folder / f"sine-{f:g}hz{tag}.rtrec"
         summary = _run_through_device(ctx, ctx.rig([*extra, *more], {"reference": reference}), rec)
         cols = read_recording(rec).columns
         t, x, r = cols["t_s"], cols["x_um"], cols["ref_um"]
@@ -484,6 +486,20 @@ def _verify_runs(ctx: Context, params: dict[str, float], freqs: list[float]) -> 
         )
         ctx.tick("verify", i + 1, len(freqs))
     return rows
+
+
+REPETITIVE_SLACK = 1.05
+"""The repetitive correction is kept when no verification sine's RMSE grows by more than this factor."""
+
+
+def repetitive_helps(rows: list[dict[str, Any]], rows_rc: list[dict[str, Any]]) -> bool:
+    """Whether verification with the repetitive correction (``rows_rc``) beats the rows without it: a
+    lower mean RMSE over the band, and no frequency worse by more than :data:`REPETITIVE_SLACK`."""
+    a = [r["rmse_um"] for r in rows]
+    b = [r["rmse_um"] for r in rows_rc]
+    if len(a) != len(b) or not all(math.isfinite(x) for x in b):
+        return False
+    return sum(b) < sum(a) and all(y <= REPETITIVE_SLACK * x for x, y in zip(a, b, strict=True))
 
 
 def stage_verify(ctx: Context) -> dict[str, Any]:
@@ -504,11 +520,24 @@ def stage_verify(ctx: Context) -> dict[str, Any]:
                 raise
             backoffs.append({"params": dict(params), "fault": str(exc)})
             params = {**params, "k": round(params["k"] / 2, 6), "s": round(params["s"] / 2, 6)}
+    # the repetitive correction (not in the paper) on the same sines: kept when it lowers the band's mean
+    # error and is nowhere more than REPETITIVE_SLACK worse (a run that faults with it: not kept)
+    try:
+        rows_rc: list[dict[str, Any]] | None = _verify_runs(
+            ctx, {**params, "repetitive": "reference"}, freqs, "-repetitive"
+        )
+    except Faulted:
+        rows_rc = None
+    keep = rows_rc is not None and repetitive_helps(rows, rows_rc)
+    chosen = rows_rc if (keep and rows_rc is not None) else rows
     return {
-        "rows": rows,
-        "params": params,
+        "rows": chosen,
+        "rows_without_repetitive": rows,
+        "rows_repetitive": rows_rc,
+        "repetitive": keep,
+        "params": {**params, "repetitive": "reference"} if keep else params,
         "backoffs": backoffs,
-        "all_within_half_the_paper": all(r["ok"] for r in rows),
+        "all_within_half_the_paper": all(r["ok"] for r in chosen),
         "controller": "mrac",
         "device": rig0.config.driver.kind,
     }
@@ -552,6 +581,11 @@ def stage_write(ctx: Context) -> dict[str, Any]:
     for key in ("delay_lag_s", "delay_filter_s", "delay_filter_taps"):
         if key in p:
             values[f"controller.{key}"] = (p[key], why_tune)
+    if p.get("repetitive") == "reference":
+        values["controller.repetitive"] = (
+            "reference",
+            "learns the reference's harmonics over its periods (not in the paper): kept by verification",
+        )
     header = [
         f"The effective rig of {cmd}",
         f"commissioned {time.strftime('%Y-%m-%d %H:%M:%S')}",

@@ -27,7 +27,7 @@ import itertools
 import math
 import os
 import tempfile
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import Executor, ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -420,13 +420,16 @@ def tune_tracking(
     return TrackingTuneResult(params, best, margin, test, len(ev.done), rejected, ev.done)
 
 
-def gains_text(p: dict[str, float]) -> str:
+def gains_text(p: Mapping[str, Any]) -> str:
     """The tracking search's choice in words: k, s (1/s), lag_s and, when searched, the delay
-    compensation's delay_lag_s, delay_filter_s (s) and delay_filter_taps."""
+    compensation's delay_lag_s, delay_filter_s (s) and delay_filter_taps; the repetitive correction when
+    commissioning's verification kept it."""
     text = f"k = {p['k']:g}, s = {p['s']:g}, lag_s = {p.get('lag_s', 0.0):g}"
     for key in ("delay_lag_s", "delay_filter_s", "delay_filter_taps"):
         if key in p:
             text += f", {key} = {p[key]:g}"
+    if p.get("repetitive", "off") != "off":
+        text += f", repetitive = {p['repetitive']}"
     return text
 
 
