@@ -224,8 +224,9 @@ class ControllerConfig(Section):
     )
     repetitive: Literal["off", "reference"] = Field(
         "off",
-        description="quasistatic preset: a repetitive correction of H learnt over the periods of a "
-        "periodic reference (sine, triangle), the error the model leaves at its harmonics; not in the paper",
+        description="quasistatic preset: a correction of the tracked reference, learnt over the periods of "
+        "a periodic reference (sine, triangle): the error the model leaves at its harmonics; not in the "
+        "paper",
     )
     repetitive_gain: float = Field(
         0.5, gt=0.0, le=1.0, description="repetitive correction: the share of a period's error it learns"
