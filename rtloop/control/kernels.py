@@ -59,7 +59,7 @@ X_EP = 24  # the error the integrators take: e, or with delay compensation the p
 X_SP_I, X_SP_N = 25, 26  # the correction history's newest slot and its number of entries
 X_SP_EF = 27  # ê through the low-pass C_SP_TAUF (µm)
 X_SP_EPREV = 28  # the previous tick's ê (µm), for the two-tick average C_SP_AVG
-X_RC = 29  # the repetitive correction added to H this tick (µm)
+X_RC = 29  # the repetitive correction q of the tracked reference this tick (µm): x_m + q is tracked
 X_RC_T0 = 30  # since when (s) the reference has repeated with the period N T
 X_HEADER = 31
 # after the header: the reference model's state and its scratch (2n), then the correction history of the
