@@ -149,11 +149,23 @@ def test_the_tick_allocates_nothing_with_changes_arriving(tick: str) -> None:
         tracemalloc.Filter(False, threading.__file__, all_frames=True),
     ]
 
+    def run_paced(n: int, chunks: int = 40) -> None:
+        # in 40 runs of n/40 ticks, each begun with a change pending: on the virtual clock the compiled
+        # tick runs 9000 ticks faster than the changer's 1 ms can fill them, and how many changes a free
+        # run met depended on this machine's speed (94 in one CI run, against the 100 asserted below).
+        # The same number of runs for either length: a run of the loop keeps a little of its own
+        for _ in range(chunks):
+            for _ in range(2000):
+                if h.plane.pending:
+                    break
+                done.wait(0.0005)
+            h.run(n // chunks)
+
     def kept_after(n: int) -> int:
         gc.collect()
         tracemalloc.start(12)
         before = tracemalloc.take_snapshot()
-        h.run(n)
+        run_paced(n)
         after = tracemalloc.take_snapshot()
         tracemalloc.stop()
         diff = after.filter_traces(keep).compare_to(before.filter_traces(keep), "filename")
@@ -162,7 +174,7 @@ def test_the_tick_allocates_nothing_with_changes_arriving(tick: str) -> None:
     th = threading.Thread(target=changer)
     th.start()
     try:
-        h.run(2000)
+        run_paced(2000)
         short, long = kept_after(1000), kept_after(6000)
     finally:
         done.set()
