@@ -13,7 +13,6 @@ import pytest
 from test_control import _model
 
 from drivers.base import Measurement
-from rtloop.app.wiring import reference_period_s
 from rtloop.config import RigConfig, embedded_rig, load_rig
 from rtloop.control import kernels as CK
 from rtloop.control.mrac import MracController, MracSettings
@@ -136,9 +135,9 @@ def test_its_output_stays_within_its_bound() -> None:
 
 def test_the_period_follows_a_periodic_reference_and_nothing_else() -> None:
     rig = load_rig(embedded_rig(), ["reference.freq_hz=40.0"])
-    assert reference_period_s(rig.config.reference) == pytest.approx(0.025)
+    assert rig.config.reference.repeat_s() == pytest.approx(0.025)
     tv = load_rig(embedded_rig(), [], {"reference": {"kind": "tv_sine", "f0_hz": 5.0, "f1_hz": 100.0}})
-    assert reference_period_s(tv.config.reference) == 0.0
+    assert tv.config.reference.repeat_s() == 0.0
 
 
 def test_the_rig_file_refuses_it_where_it_cannot_work(tmp_path: object) -> None:

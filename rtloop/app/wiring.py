@@ -6,7 +6,7 @@ the same way.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from drivers.base import DriverContext
 from rtloop.config import ControllerConfig, Rig
@@ -50,12 +50,6 @@ def build_driver(rig: Rig, clock: Clock) -> Driver:
 
     cls = driver_class(rig.config.driver.kind)  # load_rig has checked that the kind exists
     return cls(rig.driver_settings, driver_context(rig, clock))
-
-
-def reference_period_s(spec: Any) -> float:
-    """The period (s) of a periodic reference (``[reference]``: a sine or a triangle), 0 otherwise."""
-    kind = getattr(spec, "kind", None)
-    return 1.0 / float(spec.freq_hz) if kind in ("sine", "triangle") else 0.0
 
 
 def mrac_settings(
@@ -149,7 +143,7 @@ def build_controllers(rig: Rig) -> dict[str, Controller]:
                 rig.config.loop.period_s,
                 safety.u_min_v,
                 safety.u_max_v,
-                reference_period_s(rig.config.reference),
+                rig.config.reference.repeat_s(),
             )
         except ValueError:
             continue  # a controller this rig's settings cannot make is not one to switch to
@@ -178,7 +172,7 @@ def build_controller(rig: Rig) -> Controller:
             rig.config.loop.period_s,
             safety.u_min_v,
             safety.u_max_v,
-            reference_period_s(rig.config.reference),
+            rig.config.reference.repeat_s(),
         )
     except ValueError as exc:
         raise BadInputError(source, "controller", str(exc)) from None

@@ -121,6 +121,11 @@ class WaveformSpec(BaseModel):
         """The level the waveform swings about (its unit)."""
         return float(getattr(self, "offset", 0.0))
 
+    def repeat_s(self) -> float:
+        """The period (s) after which the waveform repeats exactly, by design; 0 when it does not (a
+        constant, steps, a sweep, a multisine, a file)."""
+        return 0.0
+
 
 class ConstantSpec(WaveformSpec):
     """A constant level."""
@@ -153,6 +158,9 @@ class SineSpec(WaveformSpec):
     def peak_deviation(self) -> float:
         return self.amplitude
 
+    def repeat_s(self) -> float:
+        return 1.0 / self.freq_hz
+
 
 class TriangleSpec(WaveformSpec):
     """Symmetric triangle between ``offset ± amplitude`` at ``freq_hz``, from ``offset`` rising."""
@@ -170,6 +178,9 @@ class TriangleSpec(WaveformSpec):
 
     def peak_deviation(self) -> float:
         return self.amplitude
+
+    def repeat_s(self) -> float:
+        return 1.0 / self.freq_hz
 
 
 class MultiSineSpec(WaveformSpec):
