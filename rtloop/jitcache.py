@@ -1,4 +1,5 @@
-"""Where numba keeps its compiled kernels: a folder per state of the sources.
+"""How rtloop's kernels are compiled (:func:`kernel`), and where numba keeps them: a folder per state of
+the sources.
 
 numba's on-disk cache notices only a change of the file that defines a kernel. Kernels here read layout
 constants of other modules as compile-time constants (the plant's parameter offsets ``P_HYS`` … from
@@ -20,11 +21,58 @@ import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 PACKAGES = ("rtloop", "sim_backends", "drivers")
 SKIP = ("rtloop/cli", "rtloop/dashboard", "rtloop/app")
+KERNEL_OPTIONS: dict[str, Any] = {"cache": True, "no_cfunc_wrapper": True}
+"""What every kernel is compiled with. No cfunc wrapper: numba builds one per kernel, a C-callable twin
+for taking its address or passing it as a first-class function, which rtloop never does; building them
+was a tenth of a cold start's compiling."""
+
 STALE_S = 86400.0
 """Cache folders of other source states unused this long are removed."""
+
+
+def kernel(fn: Any = None, /, *, internal: bool = False, **options: Any) -> Any:
+    """``numba.njit`` with :data:`KERNEL_OPTIONS`, as ``@kernel`` or ``@kernel(nogil=True, ...)``;
+    ``options`` are numba's and override them (``cache=False``).
+
+    ``internal``: a kernel that only other kernels call, never Python. It is compiled without numba's
+    CPython wrapper too (the boxing of its arguments and result: 40 such kernels were ~6 % of a cold
+    start's compiling). numba would jump to the missing wrapper on a call from Python and crash the
+    process, so such a call raises TypeError instead; ``py_func`` still runs it as Python.
+    ``tests/test_jitcache.py`` checks that no Python code calls one."""
+    import numba  # here, not above: configure() must run before numba reads its settings
+
+    opts = {**KERNEL_OPTIONS, **options}
+    if internal:
+        opts["no_cpython_wrapper"] = True
+
+    def build(f: Any) -> Any:
+        d = numba.njit(**opts)(f)
+        if internal:
+            d.__class__ = _internal_class(type(d))
+        return d
+
+    return build if fn is None else build(fn)
+
+
+_INTERNAL: dict[type, type] = {}
+
+
+def _internal_class(base: type) -> type:
+    """numba's dispatcher class ``base`` with a call from Python refused (see :func:`kernel`)."""
+    if base not in _INTERNAL:
+
+        def __call__(self: Any, *args: Any, **kwargs: Any) -> Any:
+            raise TypeError(
+                f"{self.py_func.__module__}.{self.py_func.__qualname__} is an internal kernel (compiled "
+                "without a CPython wrapper): call it from a kernel, or its py_func from Python"
+            )
+
+        _INTERNAL[base] = type(f"Internal{base.__name__}", (base,), {"__call__": __call__})
+    return _INTERNAL[base]
 
 
 def _stamps(packages: Sequence[Path]) -> list[tuple[str, int, int]]:

@@ -35,7 +35,7 @@ NP = 12
 NS = 3
 
 
-@kernel
+@kernel(internal=True)
 def amp_target(p: FloatArray, p0: int, u_v: float) -> float:
     """gain_ratio · u clamped to the rails (V); a nan command is taken as 0 V."""
     v = p[p0] * u_v if u_v == u_v else 0.0
@@ -56,7 +56,7 @@ def amp_reset(p: FloatArray, p0: int, s: FloatArray, s0: int, u_v: float) -> flo
     return v
 
 
-@kernel
+@kernel(internal=True)
 def amp_substep(p: FloatArray, p0: int, s: FloatArray, s0: int, u_v: float) -> float:
     """One internal step with ``u_v`` held; returns the stack voltage at its end (V)."""
     v = amp_target(p, p0, u_v)

@@ -20,11 +20,11 @@ from __future__ import annotations
 import copy
 from typing import Any
 
-import numba
 import numpy as np
 from numpy.typing import NDArray
 
 from drivers.base import STATUS_NO_LOAD, STATUS_OK, STATUS_SATURATED
+from rtloop.jitcache import kernel
 from rtloop.signals.compiled import pack, wave_value
 from sim_backends import amplifier as amp
 from sim_backends import creep as crp
@@ -63,7 +63,7 @@ IO_U, IO_T_LAST, IO_U_MIN, IO_U_MAX, IO_Q_PER_V, IO_HAS_LOAD, IO_HAS_WAVE = rang
 N_IO = 7
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(nogil=True, internal=True)
 def _normal(p: FloatArray, s: FloatArray, rng: Any, k: int) -> float:
     """The k-th normal of the stream since the chunk was filled: from the chunk while it lasts, then
     straight from the generator (which stands just past the chunk)."""
@@ -72,7 +72,7 @@ def _normal(p: FloatArray, s: FloatArray, rng: Any, k: int) -> float:
     return rng.standard_normal()
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(nogil=True)
 def plant_advance_drawing(
     p: FloatArray, s: FloatArray, rng: Any, u_v: float, q_n: float, dt_s: float
 ) -> None:
@@ -102,7 +102,7 @@ def plant_advance_drawing(
     s[S_NOISE_IDX] = k if k < nlen else nlen
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(nogil=True)
 def sim_read(
     io: FloatArray, p: FloatArray, s: FloatArray, load_wave: FloatArray, rng: Any, now_s: float
 ) -> tuple[float, float, int]:
@@ -120,7 +120,7 @@ def sim_read(
     return s[S_SEN + 2], s[S_SEN + 3], status
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(nogil=True, internal=True)
 def sim_write(io: FloatArray, volts: float) -> None:
     """``SimDriver.write``: the command clamped to the amplifier's range (nan: 0 clamped), held."""
     lo, hi = io[IO_U_MIN], io[IO_U_MAX]

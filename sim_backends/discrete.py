@@ -12,12 +12,12 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from typing import Any, ClassVar, TypeVar, cast
+from typing import Any, ClassVar, TypeVar
 
-import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from rtloop import jitcache
 from rtloop.lti import zoh as _zoh
 
 FloatArray = NDArray[np.float64]
@@ -26,20 +26,18 @@ IntArray = NDArray[np.int64]
 Fn = TypeVar("Fn", bound=Callable[..., Any])
 
 
-def kernel(fn: Fn) -> Fn:
-    """``@numba.njit(cache=True)`` for the plant's per-step kernels, compiled without NRT reference
+def kernel(fn: Fn | None = None, /, *, internal: bool = False) -> Any:
+    """:func:`rtloop.jitcache.kernel` for the plant's per-step kernels, compiled without NRT reference
     counting (``_nrt=False``).
 
     Why: numba increments and decrements the reference count of every array passed to a non-inlined
     njit call, atomically; with the blocks' step functions taking the flat P and S arrays that costs
     ~22 ns per call on this machine (a tick runs ~6 calls × 50 internal steps), against ~1 ns without.
     These kernels never allocate, so they need no NRT; functions that allocate (``substep_counts``,
-    ``hyst_reset``) keep it, and may be called from here.
+    ``hyst_reset``) keep it, and may be called from here. ``internal``: as for
+    :func:`rtloop.jitcache.kernel`.
     """
-    return cast(Fn, numba.njit(**_KERNEL_OPTIONS)(fn))
-
-
-_KERNEL_OPTIONS: dict[str, Any] = {"cache": True, "_nrt": False}
+    return jitcache.kernel(fn, internal=internal, _nrt=False)
 
 
 _STEP_TOL = 1e-6
@@ -51,13 +49,13 @@ def zoh(a: FloatArray, b: FloatArray, h_s: float) -> tuple[FloatArray, FloatArra
     return _zoh(a, b, h_s)
 
 
-@numba.njit(cache=True)
+@jitcache.kernel
 def steps_reached(t_acc_s: float, inv_h: float) -> int:
     """Internal steps whose end lies at or before ``t_acc_s`` (with a tolerance of 1e-6 step)."""
     return math.floor(t_acc_s * inv_h + _STEP_TOL)
 
 
-@numba.njit(cache=True)
+@jitcache.kernel
 def substep_counts(dt_s: FloatArray, inv_h: float) -> IntArray:
     """For each dt of a sequence: how many internal steps advancing by it runs (same arithmetic as
     :class:`SubStepClock`, so streaming and batch agree)."""

@@ -52,7 +52,7 @@ KIND_BOUC_WEN = 0.0
 KIND_CRPI = 1.0
 
 
-@kernel
+@kernel(internal=True)
 def bouc_wen_h(h: float, du: float, ad: float, beta: float, gamma: float) -> float:
     """The Bouc–Wen variable h after the voltage moves by ``du`` (exact for n = 1, monotonic step).
 
@@ -84,7 +84,7 @@ def bouc_wen_h(h: float, du: float, ad: float, beta: float, gamma: float) -> flo
     return hinf + (h - hinf) * math.exp(-lam * p)
 
 
-@kernel
+@kernel(internal=True)
 def bouc_wen_remember(
     rest_v: float, first_v: float, last_v: float, ad: float, beta: float, gamma: float
 ) -> float:
@@ -135,7 +135,7 @@ def hyst_reset(
     return z
 
 
-@kernel
+@kernel(internal=True)
 def hyst_substep(
     p: FloatArray,
     p0: int,
@@ -160,7 +160,7 @@ def hyst_substep(
     return hyst_effects(p, p0, s, s0, zu, u_v, du, f_n)
 
 
-@kernel
+@kernel(internal=True)
 def hyst_effects(
     p: FloatArray, p0: int, s: FloatArray, s0: int, zu: float, u_v: float, du: float, f_n: float
 ) -> float:

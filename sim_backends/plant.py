@@ -60,7 +60,7 @@ O_X, O_F, O_U, O_Z, O_XTRUE = range(5)
 MODE_NONE, MODE_ACTUATOR, MODE_REPLAY = 0, 1, 2
 
 
-@kernel
+@kernel(internal=True)
 def _crpi_arrays(p: FloatArray, s: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Views of the CRPI model's packed parameters and state (empty for Bouc–Wen); no allocation."""
     a, n = int(p[P_CP_OFF]), int(p[P_CP_LEN])
@@ -68,7 +68,7 @@ def _crpi_arrays(p: FloatArray, s: FloatArray) -> tuple[FloatArray, FloatArray]:
     return p[a : a + n], s[b : b + m]
 
 
-@kernel
+@kernel(internal=True)
 def _run_substeps(p: FloatArray, s: FloatArray, u_v: float, q_n: float) -> bool:
     """Run the internal steps the requested time has reached; False when the noise chunk runs out first
     (the state is consistent: call again after a refill)."""

@@ -41,7 +41,7 @@ NS = 5
 NOISE_PER_STEP = 2
 
 
-@kernel
+@kernel(internal=True)
 def quantize(v: float, q: float) -> float:
     """``v`` rounded to the nearest multiple of the step ``q`` (no rounding for q = 0)."""
     if q > 0.0:
@@ -49,7 +49,7 @@ def quantize(v: float, q: float) -> float:
     return v
 
 
-@kernel
+@kernel(internal=True)
 def _read_x(p: FloatArray, p0: int, s: FloatArray, s0: int, y: float) -> float:
     v = quantize(y, p[p0 + 9])
     sat = 0.0
@@ -64,7 +64,7 @@ def _read_x(p: FloatArray, p0: int, s: FloatArray, s0: int, y: float) -> float:
     return v
 
 
-@kernel
+@kernel(internal=True)
 def _read_f(p: FloatArray, p0: int, s: FloatArray, s0: int, f: float) -> None:
     s[s0 + 3] = quantize(f, p[p0 + 14]) if p[p0 + 12] != 0.0 else math.nan
 

@@ -3,10 +3,14 @@ defines a kernel) gives a new folder, so no kernel compiled against an old layou
 
 from __future__ import annotations
 
+import ast
 import os
 import subprocess
 import sys
 from pathlib import Path
+
+import numpy as np
+import pytest
 
 from rtloop import jitcache
 
@@ -119,3 +123,69 @@ def test_a_lean_cache_load_runs_the_kernel_and_a_later_compile_still_works(tmp_p
     )
     assert second.returncode == 0, second.stderr
     assert second.stdout.strip() == "ok"
+
+
+def _is_kernel(deco: ast.expr) -> bool:
+    f = deco.func if isinstance(deco, ast.Call) else deco
+    return (isinstance(f, ast.Name) and f.id == "kernel") or (
+        isinstance(f, ast.Attribute) and f.attr == "kernel"
+    )
+
+
+def _is_internal(deco: ast.expr) -> bool:
+    return (
+        _is_kernel(deco)
+        and isinstance(deco, ast.Call)
+        and any(
+            k.arg == "internal" and isinstance(k.value, ast.Constant) and k.value.value for k in deco.keywords
+        )
+    )
+
+
+def test_no_python_code_calls_an_internal_kernel() -> None:
+    """A kernel compiled without its CPython wrapper (``kernel(internal=True)``) is named only inside other
+    kernels' bodies, in the package and in the tests and benchmarks alike (this file's test of the refusal
+    apart)."""
+    root = Path(__file__).resolve().parents[1]
+    trees = {
+        p: ast.parse(p.read_text())
+        for d in ("rtloop", "sim_backends", "drivers", "tests", "benchmarks")
+        for p in (root / d).rglob("*.py")
+        if p != Path(__file__).resolve()
+    }
+    internal = {
+        node.name
+        for t in trees.values()
+        for node in ast.walk(t)
+        if isinstance(node, ast.FunctionDef) and any(_is_internal(d) for d in node.decorator_list)
+    }
+    assert len(internal) >= 30  # the marking is in place (40 when it was made)
+    named_from_python: set[str] = set()
+
+    def visit(node: ast.AST, in_kernel: bool) -> None:
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            inside = any(_is_kernel(d) for d in node.decorator_list)
+            for d in node.decorator_list:
+                visit(d, in_kernel)
+            for b in node.body:
+                visit(b, inside)
+            return
+        name = (
+            node.id if isinstance(node, ast.Name) else node.attr if isinstance(node, ast.Attribute) else None
+        )
+        if name in internal and not in_kernel:
+            named_from_python.add(name)
+        for child in ast.iter_child_nodes(node):
+            visit(child, in_kernel)
+
+    for t in trees.values():
+        visit(t, False)
+    assert named_from_python == set()
+
+
+def test_an_internal_kernel_called_from_python_raises_instead_of_crashing() -> None:
+    from rtloop.control import bank
+
+    with pytest.raises(TypeError, match=r"rtloop\.control\.bank\.bank_x_m is an internal kernel"):
+        bank.bank_x_m(np.zeros((1, 4)), np.zeros(1), np.zeros(4))
+    assert bank.bank_x_m.py_func.__name__ == "bank_x_m"  # still there as Python

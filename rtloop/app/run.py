@@ -28,10 +28,10 @@ if TYPE_CHECKING:
     from rtloop.control.base import Controller
     from rtloop.runtime.loop import StopRequest
 
-COLD_COMPILE_S = 30
-"""What a first run of the default rig spends compiling, for the message a cold start prints: 27 s of CPU
-with an empty numba cache on this project's 2-core VM (numba's pipeline, ~0.3 s for each of the 92
-kernels a run needs); a busy machine takes longer (52 s of wall time at a load average of 3)."""
+COLD_COMPILE_S = 25
+"""What a first run of the default rig spends compiling, for the message a cold start prints: 22–24 s of
+wall time with an empty numba cache on this project's 2-core VM (numba's pipeline, ~0.25 s for each of the
+94 kernels a run needs); a busy machine takes longer (52 s of wall time at a load average of 3)."""
 
 _abandoned: list[threading.Thread] = []
 

@@ -21,11 +21,11 @@ import math
 import time
 from typing import Any
 
-import numba
 import numpy as np
 
 from drivers.base import DriverContext
 from rtloop.config import embedded_rig, load_rig
+from rtloop.jitcache import kernel
 from sim_backends.config import PlantConfig
 from sim_backends.driver import SimDriver, SimSettings
 from sim_backends.effects import without_effects
@@ -35,7 +35,7 @@ from sim_backends.virtual.plant_link import PlantRecipe
 DEFAULT_RIG = embedded_rig()
 
 
-@numba.njit(cache=True)
+@kernel
 def _empty(p: np.ndarray, s: np.ndarray, u: float, q: float, dt: float) -> bool:
     return dt >= 0.0
 

@@ -21,11 +21,11 @@ from __future__ import annotations
 
 from typing import Any
 
-import numba
 import numpy as np
 
 from rtloop.control.kernels import X_E, X_XM, mrac_retune, mrac_step, mrac_take_over
 from rtloop.control.pid import PS_E, PS_XM, pid_retune, pid_step, pid_take_over
+from rtloop.jitcache import kernel
 
 KIND_NONE, KIND_MRAC, KIND_PID = -1, 0, 1
 N_BANK = 3  # mrac, feedforward and pid: the most a rig has (rtloop.app.wiring.build_controllers)
@@ -36,7 +36,7 @@ N_LC = 6
 Bank = tuple[tuple[Any, ...], ...]
 
 
-@numba.njit(cache=True)
+@kernel
 def smoothstep5(s: float) -> float:
     """The quintic blend weight 6s⁵ − 15s⁴ + 10s³ on [0, 1]: its first and second derivatives vanish at
     both ends."""
@@ -94,7 +94,7 @@ def new_lc(active: int, blend_s: float) -> Any:
     return lc
 
 
-@numba.njit(cache=True)
+@kernel(internal=True)
 def slot_step(bank: Any, kinds: Any, i: int, ref: float, x: float, f: float, t: float) -> float:
     """One step of the controller in slot ``i``."""
     b = bank[i]
@@ -103,7 +103,7 @@ def slot_step(bank: Any, kinds: Any, i: int, ref: float, x: float, f: float, t: 
     return mrac_step(b[0], b[1], b[2], b[3], b[4], ref, x, f, t)
 
 
-@numba.njit(cache=True)
+@kernel(internal=True)
 def bank_x_m(bank: Any, kinds: Any, lc: Any) -> float:
     """x_m (µm) of the active controller's last step."""
     i = int(lc[LC_ACTIVE])
@@ -113,7 +113,7 @@ def bank_x_m(bank: Any, kinds: Any, lc: Any) -> float:
     return b[1][X_XM]
 
 
-@numba.njit(cache=True)
+@kernel(internal=True)
 def bank_e(bank: Any, kinds: Any, lc: Any) -> float:
     """e = x − x_m (µm) of the active controller's last step."""
     i = int(lc[LC_ACTIVE])
@@ -123,7 +123,7 @@ def bank_e(bank: Any, kinds: Any, lc: Any) -> float:
     return b[1][X_E]
 
 
-@numba.njit(cache=True)
+@kernel(internal=True)
 def _take_over(bank: Any, kinds: Any, i: int, j: int, u_prev: float, ref: float, x: float, t: float) -> None:
     b = bank[i]
     o = bank[j]
@@ -133,7 +133,7 @@ def _take_over(bank: Any, kinds: Any, i: int, j: int, u_prev: float, ref: float,
         mrac_take_over(b[0], b[1], b[3], b[4], b[5], o[0], o[1], o[3], o[4], kinds[j] == KIND_MRAC, ref)
 
 
-@numba.njit(cache=True)
+@kernel
 def bank_step(
     bank: Any, kinds: Any, lc: Any, u_prev: float, ref: float, x: float, f: float, t: float
 ) -> float:
@@ -155,7 +155,7 @@ def bank_step(
     return w * u_new + (1.0 - w) * u_old
 
 
-@numba.njit(cache=True)
+@kernel
 def bank_switch(lc: Any, kinds: Any, index: int, t_s: float) -> None:
     """Make slot ``index`` the active one from this tick on (its takeover and blend in :func:`bank_step`);
     nothing when it is the active one or not a controller."""
@@ -168,7 +168,7 @@ def bank_switch(lc: Any, kinds: Any, index: int, t_s: float) -> None:
     lc[LC_TAKE_OVER] = 1.0
 
 
-@numba.njit(cache=True)
+@kernel(internal=True)
 def bank_retune(
     bank: Any,
     kinds: Any,

@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 from numpy.typing import NDArray
 
 from rtloop.hysteresis.kernels import S_FDOT, S_UDOT, crpi_inverse_step, rate_update
+from rtloop.jitcache import kernel
 
 FloatArray = NDArray[np.float64]
 
@@ -68,7 +68,7 @@ X_HEADER = 31
 # number round(t/T) mod L: its outputs (µm), the errors e (µm) and the references r (µm)
 
 
-@numba.njit(cache=True)
+@kernel(internal=True)
 def trajectory_derivatives(cs: FloatArray, r: float, t: float) -> tuple[float, float]:
     """ẋ_m and ẍ_m of a planned trajectory from its last four samples (non-uniform spacing allowed): the
     derivatives at the newest sample of the cubic through them (Newton's divided differences), exact for
@@ -104,7 +104,7 @@ def trajectory_derivatives(cs: FloatArray, r: float, t: float) -> tuple[float, f
     return d1, d2
 
 
-@numba.njit(cache=True)
+@kernel(internal=True)
 def past_correction(cs: FloatArray, o: int, end: int, t: float, delay_s: float) -> float:
     """The applied correction c_a (µm) as it was ``delay_s`` before ``t``, from the history at ``cs[o:]``
     of the ticks before this one (``cs[o:end]``): linear between the ticks around t − delay_s, the newest
@@ -128,7 +128,7 @@ def past_correction(cs: FloatArray, o: int, end: int, t: float, delay_s: float) 
     return 0.0
 
 
-@numba.njit(cache=True)
+@kernel(internal=True)
 def push_correction(cs: FloatArray, o: int, end: int, t: float, c: float) -> None:
     """Record this tick's applied correction ``c`` (µm) at time ``t`` (s) in the history at ``cs[o:end]``."""
     n = (end - o) // 2
@@ -142,7 +142,7 @@ def push_correction(cs: FloatArray, o: int, end: int, t: float, c: float) -> Non
         cs[X_SP_N] += 1.0
 
 
-@numba.njit(cache=True)
+@kernel(internal=True)
 def _ring_at(cs: FloatArray, o: int, L: int, q: float) -> float:
     """The ring ``cs[o:o+L]`` at the fractional tick number ``q``: linear between the ticks around it."""
     i0 = math.floor(q)
@@ -151,7 +151,7 @@ def _ring_at(cs: FloatArray, o: int, L: int, q: float) -> float:
     return (1.0 - w) * cs[o + j] + w * cs[o + (j + 1) % L]
 
 
-@numba.njit(cache=True)
+@kernel(internal=True)
 def repetitive_correction(
     cp: FloatArray, cs: FloatArray, r: float, e: float, t: float, first: bool
 ) -> tuple[float, float]:
@@ -204,7 +204,7 @@ def repetitive_correction(
     return q_now, q
 
 
-@numba.njit(cache=True)
+@kernel
 def mrac_step(
     cp: FloatArray,
     cs: FloatArray,
@@ -360,7 +360,7 @@ def mrac_step(
     return u
 
 
-@numba.njit(cache=True)
+@kernel
 def mrac_retune(
     cp: FloatArray,
     cs: FloatArray,
@@ -386,7 +386,7 @@ def mrac_retune(
     cp[C_LEAD] = lead_s
 
 
-@numba.njit(cache=True)
+@kernel
 def mrac_take_over(
     cp: FloatArray,
     cs: FloatArray,

@@ -19,10 +19,10 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-import numba
 import numpy as np
 
 from drivers.base import Measurement
+from rtloop.jitcache import kernel
 
 # parameters (float64 array ``pp``) and state (``ps``)
 PP_KP, PP_KI, PP_KD, PP_DF, PP_BIAS, PP_UMIN, PP_UMAX, PP_T = range(8)
@@ -46,7 +46,7 @@ class PidSettings:
     period_s: float = 1e-3
 
 
-@numba.njit(cache=True)
+@kernel(internal=True)
 def _clamp(v: float, lo: float, hi: float) -> float:
     """Python's ``min(max(v, lo), hi)``, with its answer for nan too."""
     if lo > v:
@@ -56,7 +56,7 @@ def _clamp(v: float, lo: float, hi: float) -> float:
     return v
 
 
-@numba.njit(cache=True)
+@kernel
 def pid_reset(ps: Any) -> None:
     """Integrator empty, derivative filter at rest."""
     ps[PS_I] = 0.0
@@ -67,7 +67,7 @@ def pid_reset(ps: Any) -> None:
     ps[PS_E] = 0.0
 
 
-@numba.njit(cache=True)
+@kernel
 def pid_step(pp: Any, ps: Any, ref_um: float, x: float, t: float) -> float:
     """The control voltage (V) for reference ``ref_um`` and measured ``x`` (µm) at ``t`` (s)."""
     ps[PS_XM] = ref_um
@@ -100,7 +100,7 @@ def pid_step(pp: Any, ps: Any, ref_um: float, x: float, t: float) -> float:
     return u
 
 
-@numba.njit(cache=True)
+@kernel
 def pid_retune(pp: Any, ps: Any, kp: float, ki: float, kd: float, active: bool) -> None:
     """New gains; when ``active`` the integrator absorbs the change of K_p·e − K_d·ẋ (bumpless)."""
     if active and ps[PS_TPREV] == ps[PS_TPREV]:
@@ -112,7 +112,7 @@ def pid_retune(pp: Any, ps: Any, kp: float, ki: float, kd: float, active: bool) 
     pp[PP_KD] = kd
 
 
-@numba.njit(cache=True)
+@kernel
 def pid_take_over(pp: Any, ps: Any, u_prev_v: float, ref_um: float, x: float, t: float) -> None:
     """Become the running controller: this tick's output equals ``u_prev_v`` (see
     :meth:`PidController.take_over`)."""

@@ -29,11 +29,11 @@ taken or a taken one looks back to it through the delay. Nothing here allocates 
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 from numpy.typing import NDArray
 
 from rtloop.hysteresis import kernels as HK
+from rtloop.jitcache import kernel
 from sim_backends.amplifier import amp_reset, amp_substep
 from sim_backends.hysteresis import bouc_wen_h, bouc_wen_remember
 
@@ -69,7 +69,7 @@ L_EZ, L_EQ, L_E1 = 8, 9, 10  # the reading at reset, affine in z0, q0, 1
 L_HEADER = 16
 
 
-@numba.njit(cache=True)
+@kernel
 def post_layout(n: int, nnz: int) -> IntArray:
     """Offsets in the packed post chain: the sparse state matrix A as rows, cols, vals (nnz each), then
     the input vectors Bz, Bq, B1, Bd, the reading's state row C, the reset maps Rz, Rq, R1 (n each); the
@@ -100,7 +100,7 @@ def needed_intervals(counts: IntArray, rows: IntArray) -> NDArray[np.bool_]:
     return need
 
 
-@numba.njit(cache=True)
+@kernel(internal=True)
 def _slope_at(bp: FloatArray, sig: FloatArray, h: float) -> float:
     """σ of the segment of S holding h (the derivative of the dead-zone superposition there)."""
     j = 0
@@ -110,7 +110,7 @@ def _slope_at(bp: FloatArray, sig: FloatArray, h: float) -> float:
     return sig[j]
 
 
-@numba.njit(cache=True)
+@kernel(internal=True)
 def _crpi_columns(
     mp: FloatArray, cs: FloatArray, ud: float, fd: float, knots: int, mult: float, b: FloatArray
 ) -> float:
@@ -159,7 +159,7 @@ def _crpi_columns(
     return HK.deadzone_eval(bp, sg, h0) - sigma * h0 + mp[HK.P_OFFSET]
 
 
-@numba.njit(inline="always")
+@kernel(inline="always", cache=False)
 def _design_run(
     counts: IntArray,
     u: FloatArray,
@@ -464,7 +464,7 @@ def _design_run(
             r_at += 1
 
 
-@numba.njit(cache=True)
+@kernel
 def design_plain(
     counts: IntArray,
     u: FloatArray,
@@ -484,7 +484,7 @@ def design_plain(
     _design_run(counts, u, q, amp_p, core, mp, ms0, post, rows, need, out, BANK_OFF, bank)
 
 
-@numba.njit(cache=True)
+@kernel
 def design_banked(
     counts: IntArray,
     u: FloatArray,

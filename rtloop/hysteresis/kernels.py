@@ -24,9 +24,10 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 from numpy.typing import NDArray
+
+from rtloop.jitcache import kernel
 
 FloatArray = NDArray[np.float64]
 
@@ -84,7 +85,7 @@ def state_size(n1: int, n2: int) -> int:
 
 
 # ----------------------------------------------------------------------------------------- play (1)
-@numba.njit(cache=True, inline="always")
+@kernel(inline="always")
 def _play(y: float, v: float, r: float) -> float:
     """Backlash operator (1): max(v − r, min(v + r, y))."""
     lo = v - r
@@ -96,14 +97,14 @@ def _play(y: float, v: float, r: float) -> float:
     return y
 
 
-@numba.njit(cache=True)
+@kernel
 def play_step(r: FloatArray, y: FloatArray, v: float) -> None:
     """One sample of a bank of play operators (1): y ← F_r[v] in place, O(n), no allocation."""
     for i in range(r.shape[0]):
         y[i] = _play(y[i], v, r[i])
 
 
-@numba.njit(cache=True)
+@kernel
 def play_batch(r: FloatArray, y0: FloatArray, v: FloatArray) -> FloatArray:
     """Operator outputs over a whole signal: Y[t, i] = F_{r_i}[v, y0_i](t), from initial state y0."""
     n = r.shape[0]
@@ -119,7 +120,7 @@ def play_batch(r: FloatArray, y0: FloatArray, v: FloatArray) -> FloatArray:
     return Y
 
 
-@numba.njit(cache=True)
+@kernel
 def h1_remember(p: FloatArray, s: FloatArray, first_v: float, last_v: float, rest_v: float) -> None:
     """Set the voltage branch's play operators (1) in the packed state ``s`` to the memory of a drive that
     went from the virgin state at the centre u0 to ``first_v``, then ``last_v``, then ``rest_v`` (V), each
@@ -147,7 +148,7 @@ def play_memory(r: FloatArray, first_v: float, last_v: float) -> FloatArray:
 
 
 # ----------------------------------------------------------------------------------------- rate
-@numba.njit(cache=True, inline="always")
+@kernel(inline="always")
 def rate_update(x: float, x_prev: float, xdot: float, dt: float, tau: float) -> float:
     """Filtered derivative: backward difference through a one-pole low-pass of time constant tau
     (exact discretisation a = exp(−dt/τ)); tau = 0 is the plain backward difference."""
@@ -160,7 +161,7 @@ def rate_update(x: float, x_prev: float, xdot: float, dt: float, tau: float) -> 
     return a * xdot + (1.0 - a) * d
 
 
-@numba.njit(cache=True)
+@kernel
 def lagged_rates(t: FloatArray, x: FloatArray, tau: float) -> FloatArray:
     """For each sample, the filtered rate estimate available *before* it (one-sample lag), as the
     streaming models use it for their weights; 0 for the first two samples."""
@@ -173,7 +174,7 @@ def lagged_rates(t: FloatArray, x: FloatArray, tau: float) -> FloatArray:
     return out
 
 
-@numba.njit(cache=True, inline="always")
+@kernel(inline="always")
 def _clamp(x: float, lo: float, hi: float) -> float:
     if x < lo:
         return lo
@@ -183,7 +184,7 @@ def _clamp(x: float, lo: float, hi: float) -> float:
 
 
 # ----------------------------------------------------------------------------------------- S
-@numba.njit(cache=True)
+@kernel
 def deadzone_eval(bp: FloatArray, sig: FloatArray, h: float) -> float:
     """Output operator S(h) = ∫₀ʰ σ(η) dη with σ piecewise constant between the breakpoints bp."""
     m = bp.shape[0]
@@ -202,7 +203,7 @@ def deadzone_eval(bp: FloatArray, sig: FloatArray, h: float) -> float:
     return acc if h >= 0.0 else -acc
 
 
-@numba.njit(cache=True)
+@kernel
 def deadzone_inverse(bp: FloatArray, sig: FloatArray, Sb: FloatArray, z: float) -> float:
     """Exact inverse of S: the h with S(h) = z (S is piecewise linear, every slope > 0)."""
     m = bp.shape[0]
@@ -217,7 +218,7 @@ def deadzone_inverse(bp: FloatArray, sig: FloatArray, Sb: FloatArray, z: float) 
 
 
 # ----------------------------------------------------------------------------------------- Λ (9)
-@numba.njit(cache=True, inline="always")
+@kernel(inline="always")
 def _sigmoid(a: float) -> float:
     if a >= 0.0:
         return 1.0 / (1.0 + math.exp(-a))
@@ -225,7 +226,7 @@ def _sigmoid(a: float) -> float:
     return e / (1.0 + e)
 
 
-@numba.njit(cache=True)
+@kernel(internal=True)
 def _network(p: FloatArray, u: float, F: float) -> float:
     """Λ[u, F] (9): λ·(f(Σ wᵢ f(w1ᵢ ū + w2ᵢ F̄ + bᵢ) + b) − ½), f the sigmoid, ū and F̄ normalised."""
     h = int(p[P_H])
@@ -242,7 +243,7 @@ def _network(p: FloatArray, u: float, F: float) -> float:
 
 
 # ----------------------------------------------------------------------------------------- CRPI (10)
-@numba.njit(cache=True)
+@kernel(internal=True)
 def _h2_step(p: FloatArray, s: FloatArray, F: float) -> float:
     """Load branch H2[F] (8) with weights at the lagged load rate; commits the H2 operators."""
     n2 = int(p[P_N2])
@@ -258,7 +259,7 @@ def _h2_step(p: FloatArray, s: FloatArray, F: float) -> float:
     return acc
 
 
-@numba.njit(cache=True)
+@kernel(internal=True)
 def _commit_rates(p: FloatArray, s: FloatArray, u: float, F: float, dt: float) -> None:
     if s[S_INIT] > 0.5:
         s[S_UDOT] = rate_update(u, s[S_UPREV], s[S_UDOT], dt, p[P_TAU_U])
@@ -271,7 +272,7 @@ def _commit_rates(p: FloatArray, s: FloatArray, u: float, F: float, dt: float) -
     s[S_FPREV] = F
 
 
-@numba.njit(cache=True, inline="always")
+@kernel(inline="always")
 def _h1_step(p: FloatArray, s: FloatArray, u: float) -> float:
     """The voltage branch H1[u] (7) before S, weights at the lagged rate; commits the H1 operators."""
     n1 = int(p[P_N1])
@@ -286,7 +287,7 @@ def _h1_step(p: FloatArray, s: FloatArray, u: float) -> float:
     return h
 
 
-@numba.njit(cache=True)
+@kernel
 def crpi_step(p: FloatArray, s: FloatArray, u: float, F: float, dt: float) -> float:
     """One sample of the CRPI model (10): z = S(H1[u]) + H2[F] + Λ[u, F] + offset (µm).
 
@@ -311,7 +312,7 @@ def crpi_step(p: FloatArray, s: FloatArray, u: float, F: float, dt: float) -> fl
     return z
 
 
-@numba.njit(cache=True)
+@kernel
 def crpi_batch(
     p: FloatArray, s: FloatArray, t: FloatArray, u: FloatArray, F: FloatArray, out: FloatArray
 ) -> None:
@@ -322,7 +323,7 @@ def crpi_batch(
         out[i] = crpi_step(p, s, u[i], F[i], dt)
 
 
-@numba.njit(cache=True)
+@kernel(internal=True)
 def _pi_inverse(p: FloatArray, s: FloatArray, target_h: float) -> float:
     """Inverse of H1 by (27)–(29) at the current (lagged) rate, from the forward operator states.
 
@@ -357,7 +358,7 @@ def _pi_inverse(p: FloatArray, s: FloatArray, target_h: float) -> float:
     return v
 
 
-@numba.njit(cache=True)
+@kernel
 def crpi_inverse_step(p: FloatArray, s: FloatArray, z: float, F: float, dt: float) -> float:
     """The voltage u (V) that makes the CRPI model output ``z`` (µm) under load ``F`` (N), and commit it.
 
@@ -398,7 +399,7 @@ def crpi_inverse_step(p: FloatArray, s: FloatArray, z: float, F: float, dt: floa
     return u
 
 
-@numba.njit(cache=True)
+@kernel
 def crpi_inverse_batch(
     p: FloatArray, s: FloatArray, t: FloatArray, z: FloatArray, F: FloatArray, out: FloatArray
 ) -> None:
@@ -410,7 +411,7 @@ def crpi_inverse_batch(
 
 
 # ----------------------------------------------------------------------------------------- RDPI alone
-@numba.njit(cache=True)
+@kernel
 def rdpi_batch(
     r: FloatArray,
     b: FloatArray,
@@ -444,7 +445,7 @@ def rdpi_batch(
 
 
 # ----------------------------------------------------------------------------------------- design rows
-@numba.njit(cache=True)
+@kernel
 def cumulative_design(
     r: FloatArray,
     v: FloatArray,
@@ -481,7 +482,7 @@ def cumulative_design(
             k += 1
 
 
-@numba.njit(cache=True)
+@kernel
 def product_design(
     r: FloatArray, v: FloatArray, rows: NDArray[np.int64], mult: FloatArray, out: FloatArray, col0: int
 ) -> None:

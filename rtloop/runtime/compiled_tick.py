@@ -18,9 +18,8 @@ from __future__ import annotations
 import math
 from typing import Any
 
-import numba
-
 from rtloop.control.bank import bank_e, bank_step, bank_x_m
+from rtloop.jitcache import kernel
 from rtloop.runtime.jitter import _SKIPPED, _observe
 from rtloop.runtime.native import _mono_ns, _probe_stats, _sleep_until_ns
 from rtloop.runtime.plane_kernels import (
@@ -84,7 +83,7 @@ N_LF = 10
 E_TRANSITION, E_OVERRUN_FAULT, E_RECORDER, E_END_CHECK, E_PLANE = 1, 2, 4, 8, 16
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(nogil=True, internal=True)
 def _now(ls: Any, ts: Any) -> int:
     """The loop's clock (ns since the clock started), as ``Clock.now_ns``."""
     if ls[L_VIRTUAL]:
@@ -92,7 +91,7 @@ def _now(ls: Any, ts: Any) -> int:
     return _mono_ns(ts) - ls[L_CLOCK0]
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(nogil=True, internal=True)
 def _wait_until(ls: Any, ts: Any, deadline_ns: int, probe: Any, ru: Any, buf: Any) -> int:
     """``RealtimeClock.wait_until`` / ``VirtualClock.wait_until`` (clock time, ns); with the probe's row
     of this tick when ``probe`` has room (columns of ``rtloop.bench.breakdown.COLS``). ``probe`` None (a
@@ -130,7 +129,7 @@ def _wait_until(ls: Any, ts: Any, deadline_ns: int, probe: Any, ru: Any, buf: An
     return now - clock0
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(nogil=True)
 def run_ticks(
     ls: Any,
     lf: Any,

@@ -15,9 +15,10 @@ from __future__ import annotations
 
 from typing import Any
 
-import numba
 import numpy as np
 from numpy.typing import NDArray
+
+from rtloop.jitcache import kernel
 
 SUB_BITS = 7
 SUB = 1 << SUB_BITS
@@ -33,7 +34,7 @@ _COUNT, _SUM, _MIN, _MAX = 0, 1, 2, 3
 _OVERRUNS, _TICKS, _SKIPPED = 0, 1, 2
 
 
-@numba.njit(cache=True)
+@kernel
 def bin_index(v: int) -> int:
     """Bin of the value ``v`` ns (negative values count as 0)."""
     if v < SUB:
@@ -58,7 +59,7 @@ def bin_bounds() -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     return lo.astype(np.int64), width.astype(np.int64)
 
 
-@numba.njit(cache=True)
+@kernel
 def _record(hist: Any, stats: Any, ch: int, v: int) -> None:
     if v < 0:
         v = 0
@@ -71,7 +72,7 @@ def _record(hist: Any, stats: Any, ch: int, v: int) -> None:
         stats[ch, _MAX] = v
 
 
-@numba.njit(cache=True)
+@kernel
 def _observe(
     hist: Any, stats: Any, counters: Any, latency_ns: int, period_error_ns: int, compute_ns: int, overrun: int
 ) -> None:

@@ -12,8 +12,9 @@ from __future__ import annotations
 import os
 from typing import Any
 
-import numba
 from numba import types
+
+from rtloop.jitcache import kernel
 
 _CLOCK_MONOTONIC = 1
 _TIMER_ABSTIME = 1
@@ -29,13 +30,13 @@ _clock_nanosleep: Any = types.ExternalFunction(
 )
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(nogil=True, internal=True)
 def _mono_ns(ts: Any) -> int:
     _clock_gettime(_CLOCK_MONOTONIC, ts.ctypes)
     return ts[0] * 1_000_000_000 + ts[1]
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(nogil=True, internal=True)
 def _sleep_until_ns(t_ns: int, ts: Any) -> None:
     ts[2] = t_ns // 1_000_000_000
     ts[3] = t_ns % 1_000_000_000
@@ -43,7 +44,7 @@ def _sleep_until_ns(t_ns: int, ts: Any) -> None:
         pass  # EINTR: sleep on to the same absolute time
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(nogil=True, internal=True)
 def _probe_stats(fd: int, row: Any, ru: Any, buf: Any) -> None:
     """The thread's run time and run-queue wait (schedstat), page faults and context switches
     (getrusage): the probe of ``rtloop.bench.breakdown``, columns run, wait, faults, csw."""

@@ -21,9 +21,8 @@ from __future__ import annotations
 import math
 from typing import Any
 
-import numba
-
 from rtloop.control.bank import bank_retune, bank_switch, smoothstep5
+from rtloop.jitcache import kernel
 from rtloop.runtime.safety import (
     ARMED,
     IDLE,
@@ -65,20 +64,20 @@ S_ACTIVE, S_FROM, S_BLEND_T0, S_BLEND_S, S_BLENDING, S_BASE_T0, S_HOLDING, S_SAV
 N_RS = 8
 
 
-@numba.njit(cache=True)
+@kernel(internal=True)
 def _pymax(a: float, b: float) -> float:
     """Python's ``max(a, b)`` (the first unless the second is larger)."""
     return b if b > a else a
 
 
-@numba.njit(cache=True)
+@kernel(internal=True)
 def _pymin(a: float, b: float) -> float:
     """Python's ``min(a, b)``."""
     return b if b < a else a
 
 
 # ------------------------------------------------------------------------------------------ reference
-@numba.njit(cache=True)
+@kernel
 def slot_value(rp: Any, i: int, t: float) -> float:
     """The parametric reference of slot ``i`` at loop time ``t`` (s)."""
     kind = rp[i, R_KIND]
@@ -97,7 +96,7 @@ def slot_value(rp: Any, i: int, t: float) -> float:
     return off + g * rp[i, R_AMP] * tri
 
 
-@numba.njit(cache=True)
+@kernel
 def reference_value(rp: Any, rs: Any, t: float) -> float:
     """The live reference at ``t`` when no slot is the rig's own waveform object: the active slot, faded
     in from the previous one while a blend lasts (the blend ends itself)."""
@@ -111,14 +110,14 @@ def reference_value(rp: Any, rs: Any, t: float) -> float:
     return v
 
 
-@numba.njit(cache=True)
+@kernel
 def _one(rp: Any, rs: Any, wave: Any, i: int, t: float) -> float:
     if i < 0:
         return wave_value(wave, t - rs[S_BASE_T0])
     return slot_value(rp, i, t)
 
 
-@numba.njit(cache=True)
+@kernel
 def live_ref_value(rp: Any, rs: Any, wave: Any, t: float) -> float:
     """The live reference at ``t``, slot −1 being the rig's waveform ``wave`` (packed) from its start."""
     v = _one(rp, rs, wave, int(rs[S_ACTIVE]), t)
@@ -131,7 +130,7 @@ def live_ref_value(rp: Any, rs: Any, wave: Any, t: float) -> float:
     return v
 
 
-@numba.njit(cache=True)
+@kernel
 def slot_phase(rp: Any, i: int, t: float) -> float:
     """The phase of slot ``i`` at ``t``: radians for a sine, cycles for a triangle."""
     tau = t - rp[i, R_T0]
@@ -140,7 +139,7 @@ def slot_phase(rp: Any, i: int, t: float) -> float:
     return (rp[i, R_FREQ] * tau + rp[i, R_PHASE]) % 1.0
 
 
-@numba.njit(cache=True)
+@kernel(internal=True)
 def _begin(rs: Any, new: int, t_s: float) -> None:
     rs[S_FROM] = rs[S_ACTIVE]
     rs[S_ACTIVE] = new
@@ -148,7 +147,7 @@ def _begin(rs: Any, new: int, t_s: float) -> None:
     rs[S_BLENDING] = 1.0
 
 
-@numba.njit(cache=True)
+@kernel
 def ref_change(rp: Any, rs: Any, kind_code: int, amp: float, freq: float, off: float, t_s: float) -> None:
     """A new parametric reference from ``t_s`` on, faded in over the blend; a sine's or triangle's phase
     runs on through a change of frequency."""
@@ -168,7 +167,7 @@ def ref_change(rp: Any, rs: Any, kind_code: int, amp: float, freq: float, off: f
     _begin(rs, new, t_s)
 
 
-@numba.njit(cache=True)
+@kernel
 def ref_hold(rp: Any, rs: Any, here: float, t_s: float) -> None:
     """Blend to a constant at ``here`` (the reference's present value); :func:`ref_resume` returns."""
     cur = int(rs[S_ACTIVE])
@@ -183,7 +182,7 @@ def ref_hold(rp: Any, rs: Any, here: float, t_s: float) -> None:
     _begin(rs, new, t_s)
 
 
-@numba.njit(cache=True)
+@kernel
 def ref_resume(rp: Any, rs: Any, t_s: float) -> None:
     """Blend back from a hold to the reference that played before it."""
     if rs[S_HOLDING] == 0.0:
@@ -192,7 +191,7 @@ def ref_resume(rp: Any, rs: Any, t_s: float) -> None:
     _begin(rs, int(rs[S_SAVED]), t_s)
 
 
-@numba.njit(cache=True)
+@kernel
 def ref_restart(rp: Any, rs: Any, t_s: float) -> None:
     """The run starts now (after waiting for ``start``): the rig's reference plays from its time 0."""
     rs[S_BASE_T0] = t_s
@@ -201,7 +200,7 @@ def ref_restart(rp: Any, rs: Any, t_s: float) -> None:
 
 
 # ------------------------------------------------------------------------------------------ handover
-@numba.njit(cache=True)
+@kernel
 def plane_take(hdr: Any, pay: Any, work: Any) -> int:
     """The seqlock's read side: the sequence number of a staged change copied into ``work``, or −1."""
     seq = hdr[H_SEQ]
@@ -213,7 +212,7 @@ def plane_take(hdr: Any, pay: Any, work: Any) -> int:
     return -1
 
 
-@numba.njit(cache=True)
+@kernel
 def plane_apply_changes(
     work: Any, prm: Any, pst: Any, lc: Any, bank: Any, kinds: Any, rp: Any, rs: Any, t_s: float
 ) -> None:
@@ -236,14 +235,14 @@ def plane_apply_changes(
         ref_change(rp, rs, int(w[F_REF_KIND]), w[F_REF_AMP], w[F_REF_FREQ], w[F_REF_OFF], t_s)
 
 
-@numba.njit(cache=True)
+@kernel
 def plane_needs_here(work: Any, st: Any) -> bool:
     """Whether :func:`plane_apply_command` will hold, and so needs the reference's present value."""
     state = st[0]
     return (int(work[F_MASK]) & M_CMD) != 0 and int(work[F_CMD]) == CMD_HOLD and state in (ARMED, RUNNING)
 
 
-@numba.njit(cache=True)
+@kernel
 def plane_apply_command(work: Any, st: Any, rp: Any, rs: Any, here: float, t_s: float) -> int:
     """Apply the command of ``work`` (``here``: the reference's present value, for a hold); the
     ``APPLY_*`` bits of what the caller does in Python: arm the supervisor, request the stop."""
@@ -264,7 +263,7 @@ def plane_apply_command(work: Any, st: Any, rp: Any, rs: Any, here: float, t_s: 
     return 0
 
 
-@numba.njit(cache=True)
+@kernel
 def plane_ack(hdr: Any, rcnt: Any, seq: int, t_s: float) -> None:
     """Acknowledge change ``seq``: applied at the tick the stream ring is at, at loop time ``t_s``."""
     hdr[H_APPLIED_TICK] = rcnt[0]
@@ -272,7 +271,7 @@ def plane_ack(hdr: Any, rcnt: Any, seq: int, t_s: float) -> None:
     hdr[H_APPLIED] = seq
 
 
-@numba.njit(cache=True)
+@kernel
 def plane_slide(prm: Any, st: Any, pst: Any, t_s: float) -> None:
     """Move the voltage limits to their targets, but never past the present output by more than the slew
     limit allows this tick: the output follows at the slew rate instead of stepping."""
@@ -296,7 +295,7 @@ def plane_slide(prm: Any, st: Any, pst: Any, t_s: float) -> None:
 
 
 # ------------------------------------------------------------------------------------------ stream ring
-@numba.njit(cache=True)
+@kernel
 def push_tick(
     ring: Any,
     cnt: Any,

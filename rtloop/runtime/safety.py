@@ -40,11 +40,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-import numba
 import numpy as np
 
 from drivers.base import STATUS_DEVICE_ERROR, STATUS_SATURATED, STATUS_STALE, HardwareLimits
 from rtloop.config import SafetyConfig
+from rtloop.jitcache import kernel
 
 # ------------------------------------------------------------------------------------------ states
 IDLE, ARMED, RUNNING, STOPPING, FAULT, STOPPED = 0, 1, 2, 3, 4, 5
@@ -95,7 +95,7 @@ P_STALE_TICKS, P_STUCK_TICKS, P_STUCK_DU, P_PERIOD, P_MAX_TIMEOUTS = 7, 8, 9, 10
 N_PARAM = 12
 
 
-@numba.njit(cache=True)
+@kernel
 def _latch(st: Any, prm: Any, code: int, t_s: float, value: float, aux: float) -> None:
     """Latch fault ``code`` (if none is latched yet) and start the ramp to safe_v. Its callers pass the
     code as ``int(np.int64(F_...))`` and ``aux`` as a float: numba compiles one version per literal constant
@@ -111,7 +111,7 @@ def _latch(st: Any, prm: Any, code: int, t_s: float, value: float, aux: float) -
         st[S_FLAGS] = float(int(st[S_FLAGS]) | FLAG_TRANSITION)
 
 
-@numba.njit(cache=True)
+@kernel
 def _start_ramp(st: Any, prm: Any) -> None:
     du = abs(st[S_U] - prm[P_SAFE])
     rate = prm[P_SLEW]
@@ -120,7 +120,7 @@ def _start_ramp(st: Any, prm: Any) -> None:
     st[S_RATE] = rate
 
 
-@numba.njit(cache=True)
+@kernel
 def _filter(st: Any, prm: Any, u_raw: float, x_um: float, status: int, t_s: float, sample_ok: int) -> float:
     """One tick: the voltage for the driver (V) given the controller's ``u_raw`` (V) and the sample."""
     flags = 0

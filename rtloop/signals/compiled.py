@@ -14,10 +14,10 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from rtloop.jitcache import kernel
 from rtloop.signals.waveforms import MultiSine, Sine, Steps, Triangle, Waveform
 
 FloatArray = NDArray[np.float64]
@@ -49,7 +49,7 @@ def pack(wave: Waveform | None) -> FloatArray | None:
     return None
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(nogil=True)
 def _ramp_gain(t: float, ramp_s: float) -> float:
     if ramp_s <= 0.0 or t >= ramp_s:
         return 1.0
@@ -58,7 +58,7 @@ def _ramp_gain(t: float, ramp_s: float) -> float:
     return 0.5 - 0.5 * math.cos(math.pi * t / ramp_s)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(nogil=True, internal=True)
 def wave_value(wp: FloatArray, t: float) -> float:
     """The packed waveform ``wp`` at time ``t`` (s): what its ``value(t)`` returns."""
     kind = int(wp[0])

@@ -30,11 +30,11 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-import numba
 import numpy as np
 from numpy.typing import NDArray
 
 from rtloop.errors import BadInputError
+from rtloop.jitcache import kernel
 from rtloop.telemetry.recording import RecordingWriter
 
 COLUMNS = (
@@ -81,7 +81,7 @@ R_DROPPED, R_TICKS, R_BLOCK_TICKS = 8, 9, 10
 N_RSTATE = 11
 
 
-@numba.njit(cache=True)
+@kernel(internal=True)
 def _complete_prev(data: Any, lengths: Any, rs: Any, prev_compute_us: float, prev_flags: int) -> None:
     if rs[R_HAS_PREV]:
         slot, i = rs[R_PREV_SLOT], rs[R_PREV_IDX]
@@ -93,7 +93,7 @@ def _complete_prev(data: Any, lengths: Any, rs: Any, prev_compute_us: float, pre
             rs[R_HEAD] += 1
 
 
-@numba.njit(cache=True)
+@kernel
 def append_tick(
     data: Any,
     lengths: Any,
@@ -146,7 +146,7 @@ def append_tick(
         rs[R_WRITING] = 0
 
 
-@numba.njit(cache=True)
+@kernel
 def _flush(data: Any, lengths: Any, rs: Any, prev_compute_us: float, prev_flags: int) -> None:
     """Complete the last row and hand the part-filled block to the writer."""
     closes = rs[R_HAS_PREV] and rs[R_PREV_CLOSES]
