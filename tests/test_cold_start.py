@@ -1,15 +1,21 @@
 """A cold start (issue 13): a fresh numba cache, SIGTERM while the kernels compile. The run says that it
-compiles, stops at once with exit 130 and arms nothing (no timing asserted beyond a generous timeout)."""
+compiles and how far it has got, stops at once with exit 130 and arms nothing (no timing asserted beyond a
+generous timeout). At a terminal (tmux) the progress is a counter that grows."""
 
 from __future__ import annotations
 
 import json
 import os
+import re
+import shutil
 import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
+
+import pytest
 
 from rtloop.telemetry.recording import read_recording
 from tests.conftest import ROOT
@@ -34,7 +40,9 @@ def test_sigterm_while_compiling_exits_130_without_arming(tmp_path: Path) -> Non
         assert child.stderr is not None
         for line in child.stderr:
             err.append(line)
-            if "compiling kernels" in line:
+            # away from a terminal the progress is a line every few seconds: wait for one that counts
+            m = re.match(r"rtloop: (\d+) kernels compiled in \d+ s so far$", line.strip())
+            if m and int(m.group(1)) > 0:
                 seen.set()
 
     reader = threading.Thread(target=watch, daemon=True)
@@ -48,6 +56,7 @@ def test_sigterm_while_compiling_exits_130_without_arming(tmp_path: Path) -> Non
             child.kill()  # only the child started here
             child.wait()
     reader.join(5)
+    assert "compiling kernels (first run only" in err[0], "".join(err)
     assert child.returncode == 130, "".join(err)
     summary = json.loads(out)
     assert summary["outcome"] == "interrupted"
@@ -55,3 +64,37 @@ def test_sigterm_while_compiling_exits_130_without_arming(tmp_path: Path) -> Non
     assert summary["stop"]["by"] == "signal SIGTERM"
     r = read_recording(rec)
     assert r.n_ticks == 0 and r.summary is not None and r.summary["transitions"] == []
+
+
+@pytest.mark.skipif(shutil.which("tmux") is None, reason="needs tmux")
+def test_a_cold_start_at_a_terminal_counts_the_kernels_it_compiles(tmp_path: Path) -> None:
+    session = f"rtloop-cold-{os.getpid()}"
+    tmux = ["tmux", "-L", session]
+
+    def screen() -> str:
+        return subprocess.run(
+            [*tmux, "capture-pane", "-p", "-t", session], capture_output=True, text=True
+        ).stdout
+
+    def counts() -> list[int]:
+        return [int(n) for n in re.findall(r"rtloop: compiling: (\d+) kernels", screen())]
+
+    cmd = (
+        f"cd {tmp_path} && PYTHONPATH={ROOT} NUMBA_CACHE_DIR={tmp_path / 'numba-cache'} "
+        f"{sys.executable} -m rtloop run --duration 1; sleep 60"
+    )
+    try:
+        subprocess.run([*tmux, "new-session", "-d", "-s", session, "-x", "120", "-y", "20", cmd], check=True)
+        deadline = time.monotonic() + 120
+        first: list[int] = []
+        while not first or first[-1] == 0:
+            assert time.monotonic() < deadline, screen()
+            time.sleep(0.3)
+            first = counts()
+        while not counts() or counts()[-1] <= first[-1]:  # it grows in place
+            assert time.monotonic() < deadline, screen()
+            time.sleep(0.3)
+        assert "compiling kernels (first run only" in screen()
+        assert len(counts()) == 1  # one counter, redrawn, not a line per update
+    finally:
+        subprocess.run([*tmux, "kill-server"], capture_output=True)  # the server of this test's socket only

@@ -193,12 +193,60 @@ def warm_kernels(rig: Rig, scratch_run: bool = True, live: bool = False) -> dict
     return controllers
 
 
+class _CompileProgress:
+    """What a cold start has compiled so far, from numba's compile events (one per kernel it finishes,
+    callees included), told on ``stream``: a tqdm counter at a terminal, else a line every
+    :data:`PROGRESS_EVERY_S`; the last line says how many."""
+
+    def __init__(self, stream: TextIO) -> None:
+        from numba.core import event
+
+        self.stream = stream
+        self.count = 0  # incremented by the compiling thread only
+        self.told = 0.0
+        self.bar: Any = None
+        if getattr(stream, "isatty", lambda: False)():
+            from tqdm import tqdm
+
+            self.bar = tqdm(desc="rtloop: compiling", unit=" kernels", file=stream, leave=False)
+        progress = self
+
+        class Counter(event.Listener):
+            def on_start(self, ev: Any) -> None:
+                pass
+
+            def on_end(self, ev: Any) -> None:
+                progress.count += 1
+
+        self.listener = Counter()
+        event.register("numba:compile", self.listener)
+
+    def tell(self, elapsed_s: float) -> None:
+        if self.bar is not None:
+            self.bar.update(self.count - self.bar.n)
+        elif elapsed_s - self.told >= PROGRESS_EVERY_S:
+            self.told = elapsed_s
+            self.stream.write(f"rtloop: {self.count} kernels compiled in {elapsed_s:.0f} s so far\n")
+            self.stream.flush()
+
+    def close(self) -> None:
+        from numba.core import event
+
+        event.unregister("numba:compile", self.listener)
+        if self.bar is not None:
+            self.bar.close()
+
+
+PROGRESS_EVERY_S = 5.0
+"""How often a cold start away from a terminal says how far its compiling has got (s)."""
+
+
 def _prepare(
     rig: Rig, stop: StopRequest, stream: TextIO | None, live: bool, cold: bool
 ) -> dict[str, Controller] | None:
     """:func:`warm_kernels` in a helper thread while this one watches for a stop (``cold``: numba's cache
-    lacks the run's kernels); the controllers, or None when a stop came first (the helper is then
-    abandoned)."""
+    lacks the run's kernels, and this one tells how far the compiling has got); the controllers, or None
+    when a stop came first (the helper is then abandoned)."""
     result: list[Any] = []
     done = threading.Event()
 
@@ -211,21 +259,31 @@ def _prepare(
             done.set()
 
     t0 = time.monotonic()
+    progress = None
     if cold and stream is not None:
         stream.write(
             f"rtloop: compiling kernels (first run only, about {COLD_COMPILE_S} s, longer on a busy "
             "machine; cached for the next runs); Ctrl-C or SIGTERM stops\n"
         )
         stream.flush()
+        progress = _CompileProgress(stream)
     th = threading.Thread(target=work, name="rtloop-compile", daemon=True)
     th.start()
-    while not done.is_set() and not stop.requested:
-        done.wait(0.05)  # a signal's handler runs in this thread between the waits
+    try:
+        while not done.is_set() and not stop.requested:
+            done.wait(0.05)  # a signal's handler runs in this thread between the waits
+            if progress is not None:
+                progress.tell(time.monotonic() - t0)
+    finally:
+        if progress is not None:
+            progress.close()
     if stop.requested and not done.is_set():
         _abandoned.append(th)
         return None
-    if cold and stream is not None:
-        stream.write(f"rtloop: kernels compiled in {time.monotonic() - t0:.1f} s\n")
+    if progress is not None and stream is not None:
+        stream.write(
+            f"rtloop: kernels compiled in {time.monotonic() - t0:.1f} s ({progress.count} kernels)\n"
+        )
         stream.flush()
     out = result[0]
     if isinstance(out, BaseException):
