@@ -297,6 +297,21 @@ def test_an_hdf5_file_that_crashes_the_hdf5_library_is_one_line_of_bad_input(
     assert str(err.value) == f"{p}: not a readable HDF5 file (the HDF5 library failed on it: signal 11)"
 
 
+def test_an_hdf5_dataset_name_that_is_not_utf8_is_read_with_a_replacement_character(
+    tmp_path: Path, good_lab_files: dict[str, bytes]
+) -> None:
+    # found by the fuzz below: h5py hands such a name over as bytes, and naming the columns found crashed
+    raw = bytearray(good_lab_files[".h5"])
+    at = raw.find(b"t_s\x00")
+    raw[at + 1] = 0xDF  # "t\xdfs": not UTF-8
+    p = tmp_path / "a.h5"
+    p.write_bytes(bytes(raw))
+    assert "t\ufffds" in read_file(p).columns
+    with pytest.raises(BadInputError) as err:
+        read_trace(p)
+    assert "missing column 't_s' (found: t\ufffds, u_v, x_um)" in str(err.value)
+
+
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_malformed_mat_hdf5_and_npz_are_data_or_one_line_of_bad_input(

@@ -277,9 +277,11 @@ def _parse_hdf5(src: str, fmt: str) -> Table:
     try:
         with h5py.File(p, "r") as f:
 
-            def visit(name: str, obj: Any) -> None:
+            def visit(name: str | bytes, obj: Any) -> None:
                 if not isinstance(obj, h5py.Dataset) or obj.dtype.kind not in "biuf":
                     return
+                if isinstance(name, bytes):  # h5py hands over a path that is not UTF-8 as bytes
+                    name = name.decode("utf-8", "replace")
                 if name in ("header_json", "summary_json"):
                     return
                 if obj.size == 1:
