@@ -58,6 +58,32 @@ def kernel(fn: Any = None, /, *, internal: bool = False, **options: Any) -> Any:
     return build if fn is None else build(fn)
 
 
+class CompileCount:
+    """How many kernels this process has compiled since it was made (numba's compile events: one per
+    kernel it finishes, callees and numba's own implementations included) until :meth:`close`."""
+
+    def __init__(self) -> None:
+        from numba.core import event
+
+        self.count = 0  # incremented by the compiling thread only
+        counted = self
+
+        class Listener(event.Listener):
+            def on_start(self, ev: Any) -> None:
+                pass
+
+            def on_end(self, ev: Any) -> None:
+                counted.count += 1
+
+        self.listener = Listener()
+        event.register("numba:compile", self.listener)
+
+    def close(self) -> None:
+        from numba.core import event
+
+        event.unregister("numba:compile", self.listener)
+
+
 _INTERNAL: dict[type, type] = {}
 
 

@@ -1,6 +1,7 @@
 """A cold start (issue 13): a fresh numba cache, SIGTERM while the kernels compile. The run says that it
 compiles and how far it has got, stops at once with exit 130 and arms nothing (no timing asserted beyond a
-generous timeout). At a terminal (tmux) the progress is a counter that grows."""
+generous timeout). At a terminal (tmux) the progress is a counter that grows. The compile helper (issue
+16): it fills the run's cache, leaves with the run, and a failed one changes nothing."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -64,6 +66,10 @@ def test_sigterm_while_compiling_exits_130_without_arming(tmp_path: Path) -> Non
     assert summary["stop"]["by"] == "signal SIGTERM"
     r = read_recording(rec)
     assert r.n_ticks == 0 and r.summary is not None and r.summary["transitions"] == []
+    deadline = time.monotonic() + 10
+    while _helpers_using(tmp_path / "numba-cache"):  # the run's compile helper left with it
+        assert time.monotonic() < deadline
+        time.sleep(0.1)
 
 
 @pytest.mark.skipif(shutil.which("tmux") is None, reason="needs tmux")
@@ -96,5 +102,81 @@ def test_a_cold_start_at_a_terminal_counts_the_kernels_it_compiles(tmp_path: Pat
             time.sleep(0.3)
         assert "compiling kernels (first run only" in screen()
         assert len(counts()) == 1  # one counter, redrawn, not a line per update
+        while "kernels compiled in" not in screen():
+            assert time.monotonic() < deadline, screen()
+            time.sleep(0.3)
+        # the kernels Python calls were compiled by a second process, which is gone
+        assert re.search(
+            r"kernels compiled in [\d.]+ s \(\d+ kernels, and \d+ in a second process\)", screen()
+        )
+        assert _helpers_using(tmp_path / "numba-cache") == []
     finally:
         subprocess.run([*tmux, "kill-server"], capture_output=True)  # the server of this test's socket only
+
+
+def _helpers_using(cache: Path) -> list[int]:
+    """Pids of compile helpers (``rtloop.app.compile_helper``) whose numba cache is under ``cache``."""
+    pids = []
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            cmd = (proc / "cmdline").read_bytes()
+            env = (proc / "environ").read_bytes()
+        except OSError:
+            continue
+        if b"rtloop.app.compile_helper" in cmd and str(cache).encode() in env:
+            pids.append(int(proc.name))
+    return pids
+
+
+@pytest.fixture
+def helper_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """This process's environment as a run's after rtloop.jitcache.configure: a helper it starts compiles
+    into this empty folder."""
+    cache = tmp_path / "numba-cache"
+    cache.mkdir()
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(cache))
+    monkeypatch.setenv("RTLOOP_JITCACHE_DIR", str(cache))
+    return cache
+
+
+def _default_rig_helper() -> Any:
+    from rtloop.app.compile_helper import CompileHelper
+    from rtloop.config import embedded_rig, load_rig
+
+    return CompileHelper(load_rig(embedded_rig()), live=False)
+
+
+def test_the_compile_helper_fills_the_runs_cache_with_the_kernels_python_calls(helper_cache: Path) -> None:
+    helper = _default_rig_helper()
+    helper.wait_python_half(120)
+    n = helper.close()
+    assert n > 10  # it compiled them, from nothing
+    saved = {p.name.split("-")[0] for p in helper_cache.rglob("*.nbi")}
+    for name in ("kernels.mrac_step", "safety._filter", "jitter._observe", "recorder.append_tick"):
+        assert name in saved, sorted(saved)
+    assert not any("run_ticks" in s for s in saved)  # the tick is the run's half
+    assert _helpers_using(helper_cache) == []
+
+
+def test_a_compile_helper_leaves_when_the_run_closes_its_pipe(helper_cache: Path) -> None:
+    helper = _default_rig_helper()
+    deadline = time.monotonic() + 60
+    while not list(helper_cache.rglob("*.nbi")):  # it is compiling
+        assert time.monotonic() < deadline and helper.proc.poll() is None
+        time.sleep(0.1)
+    assert helper.proc.stdin is not None
+    helper.proc.stdin.close()
+    assert helper.proc.wait(10) == 0  # it left by itself (os._exit(0)), mid-compile, not killed
+    helper.close()
+    assert _helpers_using(helper_cache) == []
+
+
+def test_a_compile_helper_that_fails_costs_only_time(
+    helper_cache: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(sys, "executable", "/bin/false")  # exits 1 at once, before reading its rig
+    helper = _default_rig_helper()
+    helper.wait_python_half(30)
+    assert helper.close() == 0

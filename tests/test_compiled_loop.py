@@ -101,3 +101,49 @@ def test_python_loop_where_there_is_no_compiled_tick(
     assert summary["tick"] == "python" and why in summary["tick_why"]
     said = [w for w in summary["warnings"] if "the Python loop runs this rig" in w]
     assert bool(said) == warned and (not said or why in said[0])
+
+
+_COVERED = r"""
+import pickle, sys
+from numba.core import event
+from rtloop.runtime.compiled_tick import callee_signatures, run_ticks
+arg_types = pickle.loads(bytes.fromhex(sys.argv[1]))
+for dispatcher, sig in callee_signatures(arg_types):
+    dispatcher.compile(sig)
+stack, inside = [], []
+class Listener(event.Listener):
+    def on_start(self, ev):
+        f = ev.data["dispatcher"].py_func
+        if stack and f.__module__.split(".")[0] in ("rtloop", "sim_backends", "drivers"):
+            inside.append(f"{f.__module__}.{f.__qualname__} {ev.data['args']}")
+        stack.append(f)
+    def on_end(self, ev):
+        stack.pop()
+event.register("numba:compile", Listener())
+run_ticks.compile(arg_types)
+print("\n".join(inside))
+"""
+
+
+def test_the_compile_helpers_list_covers_every_kernel_the_tick_calls(tmp_path: Path) -> None:
+    """With the kernels of ``callee_signatures`` compiled first, compiling the tick itself compiles none
+    of ours (an omitted callee, or one listed with other types than the tick calls it with, would be)."""
+    import os
+    import pickle
+    import subprocess
+    import sys
+
+    from rtloop.runtime.compiled_tick import run_ticks
+    from tests.conftest import ROOT
+
+    rig = load_rig(embedded_rig(), [*VIRTUAL, "loop.tick='auto'"])
+    assert run_rig(rig, quiet=True)[0]["tick"] == "compiled"
+    for arg_types in run_ticks.signatures:  # this run's, and any other this process has loaded
+        env = dict(os.environ, PYTHONPATH=str(ROOT), NUMBA_CACHE_DIR=str(tmp_path / "cold"))
+        env.pop("RTLOOP_JITCACHE_DIR", None)
+        proc = subprocess.run(
+            [sys.executable, "-c", _COVERED, pickle.dumps(tuple(arg_types)).hex()],
+            capture_output=True, text=True, env=env, timeout=600,
+        )  # fmt: skip
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        assert proc.stdout.strip() == "", proc.stdout

@@ -142,10 +142,15 @@ def _is_internal(deco: ast.expr) -> bool:
     )
 
 
+COMPILES_ONLY = {"callee_signatures"}
+"""Python functions that name internal kernels to hand them to numba's ``compile`` (a compile builds no
+CPython wrapper either), never to call them: ``rtloop.runtime.compiled_tick.callee_signatures``."""
+
+
 def test_no_python_code_calls_an_internal_kernel() -> None:
     """A kernel compiled without its CPython wrapper (``kernel(internal=True)``) is named only inside other
     kernels' bodies, in the package and in the tests and benchmarks alike (this file's test of the refusal
-    apart)."""
+    apart), and in :data:`COMPILES_ONLY`."""
     root = Path(__file__).resolve().parents[1]
     trees = {
         p: ast.parse(p.read_text())
@@ -164,7 +169,7 @@ def test_no_python_code_calls_an_internal_kernel() -> None:
 
     def visit(node: ast.AST, in_kernel: bool) -> None:
         if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
-            inside = any(_is_kernel(d) for d in node.decorator_list)
+            inside = any(_is_kernel(d) for d in node.decorator_list) or node.name in COMPILES_ONLY
             for d in node.decorator_list:
                 visit(d, in_kernel)
             for b in node.body:

@@ -5,9 +5,10 @@ kernels the run needs are compiled, or loaded from numba's cache, in a helper th
 the controller's, the supervisor's, the recorder's, and for an in-process driver a three-tick run of the
 rig on the virtual clock, which compiles the plant and the compiled tick exactly as the run will call
 them); then the daemon runs. On a fresh install the compilation takes long (:data:`COLD_COMPILE_S`) and
-says so on stderr; a stop during it ends the run at once with exit 130, before any hardware is opened or
-anything armed (the helper thread is abandoned: the command line leaves with ``os._exit``).
-"""
+says so on stderr, and for an in-process driver a second process compiles beside this one
+(:mod:`rtloop.app.compile_helper`); a stop during it ends the run at once with exit 130, before any
+hardware is opened or anything armed (the helper thread is abandoned: the command line leaves with
+``os._exit``, which ends the second process too)."""
 
 from __future__ import annotations
 
@@ -28,10 +29,10 @@ if TYPE_CHECKING:
     from rtloop.control.base import Controller
     from rtloop.runtime.loop import StopRequest
 
-COLD_COMPILE_S = 25
-"""What a first run of the default rig spends compiling, for the message a cold start prints: 22–24 s of
-wall time with an empty numba cache on this project's 2-core VM (numba's pipeline, ~0.25 s for each of the
-94 kernels a run needs); a busy machine takes longer (52 s of wall time at a load average of 3)."""
+COLD_COMPILE_S = 15
+"""What a first run of the default rig spends compiling, for the message a cold start prints: 11-17 s of
+wall time with an empty numba cache on this project's 2-core VM, in two processes (numba's pipeline,
+~0.25 s for each of the 94 kernels a run needs; 22-27 s in one process); a busy machine takes longer."""
 
 _abandoned: list[threading.Thread] = []
 
@@ -158,23 +159,17 @@ def _controllers(rig: Rig, live: bool) -> dict[str, Controller]:
     return {str(rig.config.controller.kind): build_controller(rig)}
 
 
-def warm_kernels(rig: Rig, scratch_run: bool = True, live: bool = False) -> dict[str, Controller]:
-    """Build the rig's controllers (:func:`_controllers`) and compile (or load from numba's cache) every
-    kernel the run calls, on scratch objects: the controllers' steps, the supervisor's, the jitter
-    monitor's and the recorder's kernels and, for an in-process driver, three ticks of the rig on the
-    virtual clock (the plant, and the compiled tick when the run gets it: its one specialisation serves
-    runs with and without a control plane). ``scratch_run`` False (a warm start): the controllers alone;
-    the run loads the cached kernels it calls itself, which costs the same there."""
+def warm_python_kernels(rig: Rig, live: bool, controllers: dict[str, Controller] | None = None) -> None:
+    """Compile (or load from numba's cache) the kernels Python calls, on scratch objects: the controllers'
+    steps (of ``controllers``, else :func:`_controllers`), the supervisor's, the jitter monitor's and the
+    recorder's."""
     from drivers.base import Measurement
     from rtloop.runtime.jitter import JitterMonitor
     from rtloop.runtime.safety import Supervisor
     from rtloop.telemetry.recorder import TickRing
 
-    controllers = _controllers(rig, live)
     cfg = rig.config
-    if not scratch_run:  # warm: the run loads what it calls itself (the compiled tick needs less)
-        return controllers
-    for controller in controllers.values():
+    for controller in (controllers if controllers is not None else _controllers(rig, live)).values():
         with contextlib.suppress(Exception):  # a controller that fails here fails again in the run
             controller.step(cfg.reference.build(rig.base_dir).value(0.0), Measurement())
             controller.reset()
@@ -183,43 +178,85 @@ def warm_kernels(rig: Rig, scratch_run: bool = True, live: bool = False) -> dict
     ring = TickRing(2, 2)
     ring.warm_up()
     ring.flush()
-    if scratch_run and cfg.driver.kind == "sim":  # in-process: compile what the run calls, as it calls it
-        from rtloop.runtime.daemon import Daemon
 
-        loop = cfg.loop.model_copy(update={"clock": "virtual", "duration_s": 3 * cfg.loop.period_s})
-        scratch = Rig(cfg.model_copy(update={"loop": loop}), rig.driver_settings, rig.path, rig.raw)
-        clock = build_clock(scratch)
-        Daemon(scratch, build_driver(scratch, clock), build_controller(scratch), clock, stream=None).run()
-    return controllers
+
+def warm_kernels(
+    rig: Rig, scratch_run: bool = True, live: bool = False, helper: bool = False
+) -> tuple[dict[str, Controller], int]:
+    """Build the rig's controllers (:func:`_controllers`) and compile (or load from numba's cache) every
+    kernel the run calls: :func:`warm_python_kernels` and, for an in-process driver, three ticks of the
+    rig on the virtual clock (the plant, and the compiled tick when the run gets it: its one
+    specialisation serves runs with and without a control plane). ``scratch_run`` False (a warm start):
+    the controllers alone; the run loads the cached kernels it calls itself, which costs the same there.
+    ``helper`` (a cold start of an in-process driver, on two CPUs or more): a second process compiles
+    beside this one (:mod:`rtloop.app.compile_helper`): :func:`warm_python_kernels` while this one builds
+    the plant, then the tick's callees from the far end; :func:`warm_python_kernels` then runs here too
+    (loads, mostly). Also returns how many kernels the helper compiled."""
+    in_process = rig.config.driver.kind == "sim"
+    second = None
+    if scratch_run and helper and in_process and len(os.sched_getaffinity(0)) > 1:  # one CPU: no gain
+        from rtloop.app.compile_helper import CompileHelper
+
+        second = CompileHelper(rig, live)  # first: it starts while this process builds the controllers
+    try:
+        controllers = _controllers(rig, live)
+        if not scratch_run:  # warm: the run loads what it calls itself (the compiled tick needs less)
+            return controllers, 0
+        helped = 0
+        if second is None:
+            warm_python_kernels(rig, live, controllers)
+            if in_process:
+                _scratch_run(rig)
+        else:
+            from rtloop.runtime.compiled import run_ticks
+
+            with second.sending_tick_types(run_ticks):
+                _scratch_run(rig)
+            second.wait_python_half(HELPER_WAIT_S)
+            helped = second.close()
+            warm_python_kernels(rig, live, controllers)  # loads, unless the helper left some undone
+        return controllers, helped
+    finally:
+        if second is not None:
+            second.close()
+
+
+HELPER_WAIT_S = 120.0
+"""How long a cold start waits, once its plant and tick are compiled, for the compile helper to finish the
+kernels Python calls (s); past it, the run compiles what the helper has not saved yet itself."""
+
+
+def _scratch_run(rig: Rig) -> None:
+    """Three ticks of ``rig`` on the virtual clock, through the daemon, on a scratch driver."""
+    from rtloop.runtime.daemon import Daemon
+
+    cfg = rig.config
+    loop = cfg.loop.model_copy(update={"clock": "virtual", "duration_s": 3 * cfg.loop.period_s})
+    scratch = Rig(cfg.model_copy(update={"loop": loop}), rig.driver_settings, rig.path, rig.raw)
+    clock = build_clock(scratch)
+    Daemon(scratch, build_driver(scratch, clock), build_controller(scratch), clock, stream=None).run()
 
 
 class _CompileProgress:
-    """What a cold start has compiled so far, from numba's compile events (one per kernel it finishes,
-    callees included), told on ``stream``: a tqdm counter at a terminal, else a line every
-    :data:`PROGRESS_EVERY_S`; the last line says how many."""
+    """What a cold start has compiled so far (:class:`rtloop.jitcache.CompileCount`), told on ``stream``:
+    a tqdm counter at a terminal, else a line every :data:`PROGRESS_EVERY_S`; the last line says how
+    many."""
 
     def __init__(self, stream: TextIO) -> None:
-        from numba.core import event
+        from rtloop.jitcache import CompileCount
 
         self.stream = stream
-        self.count = 0  # incremented by the compiling thread only
+        self.counted = CompileCount()
         self.told = 0.0
         self.bar: Any = None
         if getattr(stream, "isatty", lambda: False)():
             from tqdm import tqdm
 
             self.bar = tqdm(desc="rtloop: compiling", unit=" kernels", file=stream, leave=False)
-        progress = self
 
-        class Counter(event.Listener):
-            def on_start(self, ev: Any) -> None:
-                pass
-
-            def on_end(self, ev: Any) -> None:
-                progress.count += 1
-
-        self.listener = Counter()
-        event.register("numba:compile", self.listener)
+    @property
+    def count(self) -> int:
+        return self.counted.count
 
     def tell(self, elapsed_s: float) -> None:
         if self.bar is not None:
@@ -230,9 +267,7 @@ class _CompileProgress:
             self.stream.flush()
 
     def close(self) -> None:
-        from numba.core import event
-
-        event.unregister("numba:compile", self.listener)
+        self.counted.close()
         if self.bar is not None:
             self.bar.close()
 
@@ -252,7 +287,7 @@ def _prepare(
 
     def work() -> None:
         try:
-            result.append(warm_kernels(rig, scratch_run=cold, live=live))
+            result.append(warm_kernels(rig, scratch_run=cold, live=live, helper=cold))
         except BaseException as exc:  # handed back to the caller's thread
             result.append(exc)
         finally:
@@ -280,16 +315,17 @@ def _prepare(
     if stop.requested and not done.is_set():
         _abandoned.append(th)
         return None
-    if progress is not None and stream is not None:
-        stream.write(
-            f"rtloop: kernels compiled in {time.monotonic() - t0:.1f} s ({progress.count} kernels)\n"
-        )
-        stream.flush()
     out = result[0]
     if isinstance(out, BaseException):
         raise out
-    controllers: dict[str, Controller] = out
-    return controllers
+    controllers, helped = out
+    if progress is not None and stream is not None:
+        also = f", and {helped} in a second process" if helped else ""
+        stream.write(
+            f"rtloop: kernels compiled in {time.monotonic() - t0:.1f} s ({progress.count} kernels{also})\n"
+        )
+        stream.flush()
+    return dict(controllers)
 
 
 def abandoned_work() -> bool:

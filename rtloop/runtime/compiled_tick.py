@@ -15,6 +15,7 @@ controller, so the kernel has one specialisation for every run.
 
 from __future__ import annotations
 
+import inspect
 import math
 from typing import Any
 
@@ -302,3 +303,40 @@ def run_ticks(
             ls[L_STATUS] = status
             ls[L_EVENT] = event
             return event
+
+
+def callee_signatures(arg_types: tuple[Any, ...]) -> list[tuple[Any, tuple[Any, ...]]]:
+    """Every kernel :func:`run_ticks` calls, each with the argument types it calls it with, given its own
+    ``arg_types`` (numba types); the last call first. A cold start's compile helper
+    (:mod:`rtloop.app.compile_helper`) compiles them from this end while the run compiles
+    :func:`run_ticks`, whose numba compiles its callees from the other. ``tests/test_compiled_loop.py``
+    checks the list against the calls and the types :func:`run_ticks` compiles them with."""
+    from numba.core import types
+
+    a = dict(zip(inspect.signature(run_ticks.py_func).parameters, arg_types, strict=True))
+    f8, i8, b1 = types.float64, types.int64, types.boolean
+    bank = (a["bank"], a["kinds"], a["lc"])
+    return [
+        (_observe, (a["hist"], a["stats"], a["counters"], i8, i8, i8, b1)),
+        (push_tick, (a["ring"], a["rcnt"], *[f8] * 9)),
+        (append_tick, (a["rdata"], a["rlen"], a["rrs"], f8, i8, *[f8] * 10)),
+        (bank_e, bank),
+        (bank_x_m, bank),
+        (sim_write, (a["io"], f8)),
+        (_filter, (a["st"], a["prm"], f8, f8, i8, f8, b1)),
+        (bank_step, (*bank, f8, f8, f8, f8, f8)),
+        (plane_slide, (a["prm"], a["st"], a["pst"], f8)),
+        (plane_ack, (a["hdr"], a["rcnt"], i8, f8)),
+        (plane_apply_command, (a["work"], a["st"], a["rp"], a["rs"], f8, f8)),
+        (live_ref_value, (a["rp"], a["rs"], a["ref_wave"], f8)),
+        (plane_needs_here, (a["work"], a["st"])),
+        (
+            plane_apply_changes,
+            (a["work"], a["prm"], a["pst"], a["lc"], a["bank"], a["kinds"], a["rp"], a["rs"], f8),
+        ),
+        (plane_take, (a["hdr"], a["pay"], a["work"])),
+        (_mono_ns, (a["ts"],)),
+        (sim_read, (a["io"], a["p"], a["s"], a["load_wave"], a["rng"], f8)),
+        (_now, (a["ls"], a["ts"])),
+        (_wait_until, (a["ls"], a["ts"], i8, a["probe"], a["ru"], a["buf"])),
+    ]
