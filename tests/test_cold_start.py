@@ -162,6 +162,7 @@ def test_the_compile_helper_fills_the_runs_cache_with_the_kernels_python_calls(h
 
 def test_a_compile_helper_leaves_when_the_run_closes_its_pipe(helper_cache: Path) -> None:
     helper = _default_rig_helper()
+    assert helper.proc is not None
     deadline = time.monotonic() + 60
     while not list(helper_cache.rglob("*.nbi")):  # it is compiling
         assert time.monotonic() < deadline and helper.proc.poll() is None
@@ -176,7 +177,8 @@ def test_a_compile_helper_leaves_when_the_run_closes_its_pipe(helper_cache: Path
 def test_a_compile_helper_that_fails_costs_only_time(
     helper_cache: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(sys, "executable", "/bin/false")  # exits 1 at once, before reading its rig
-    helper = _default_rig_helper()
-    helper.wait_python_half(30)
-    assert helper.close() == 0
+    for cannot in ("/bin/false", "/nonexistent/python"):  # exits 1 at once; cannot be started at all
+        monkeypatch.setattr(sys, "executable", cannot)
+        helper = _default_rig_helper()
+        helper.wait_python_half(30)
+        assert helper.close() == 0

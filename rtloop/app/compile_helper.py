@@ -42,22 +42,26 @@ class CompileHelper:
     switch to, as :func:`rtloop.app.run.warm_kernels` builds them)."""
 
     def __init__(self, rig: Rig, live: bool) -> None:
-        # NUMBA_CACHE_DIR and RTLOOP_JITCACHE_DIR are set by now (rtloop.jitcache.configure): the helper
-        # inherits the run's cache folder
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "rtloop.app.compile_helper"],
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL,  # a helper's failure costs time only; the run reports its own
-            env=dict(os.environ),
-        )
         self.count = 0  # the last count the helper wrote
         self._out = b""
+        self.proc: subprocess.Popen[bytes] | None = None
+        try:
+            # NUMBA_CACHE_DIR and RTLOOP_JITCACHE_DIR are set by now (rtloop.jitcache.configure): the
+            # helper inherits the run's cache folder
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "rtloop.app.compile_helper"],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.DEVNULL,  # a helper's failure costs time only; the run reports its own
+                env=dict(os.environ),
+            )
+        except OSError:
+            return  # no helper (no interpreter to start, no process to spare): the run compiles alone
         self._send((rig, live))
 
     def _send(self, obj: Any) -> None:
         try:
-            assert self.proc.stdin is not None
+            assert self.proc is not None and self.proc.stdin is not None
             pickle.dump(obj, self.proc.stdin)
             self.proc.stdin.flush()
         except (OSError, ValueError, pickle.PicklingError):
@@ -91,8 +95,10 @@ class CompileHelper:
 
     def _read(self, timeout_s: float) -> bool:
         """Take what the helper wrote within ``timeout_s``; False at its end of output."""
-        out = self.proc.stdout
-        if out is None or out.closed or not select.select([out], [], [], max(timeout_s, 0.0))[0]:
+        out = self.proc.stdout if self.proc is not None else None
+        if out is None or out.closed:
+            return False
+        if not select.select([out], [], [], max(timeout_s, 0.0))[0]:
             return True
         chunk = os.read(out.fileno(), 4096)
         self._out += chunk
@@ -110,18 +116,22 @@ class CompileHelper:
 
     def close(self) -> int:
         """Stop the helper (closing its stdin is what tells it); how many kernels it compiled."""
-        if self.proc.stdin is not None:
+        proc = self.proc
+        if proc is None:
+            return self.count
+        if proc.stdin is not None:
             with contextlib.suppress(OSError):
-                self.proc.stdin.close()
+                proc.stdin.close()
         try:
-            self.proc.wait(2.0)
+            proc.wait(2.0)
         except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
-        while self._read(0.0) and self.proc.stdout is not None and not self.proc.stdout.closed:
+            proc.kill()
+            proc.wait()
+        deadline = time.monotonic() + 1.0  # what it wrote before it left (its end of output follows)
+        while time.monotonic() < deadline and self._read(deadline - time.monotonic()):
             pass
-        if self.proc.stdout is not None:
-            self.proc.stdout.close()
+        if proc.stdout is not None:
+            proc.stdout.close()
         return self.count
 
 
