@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from rtloop.bench.loop_alloc import kernel_call_filter, nrt_counts
 from rtloop.runtime import control as C
 from rtloop.runtime.live import Refused
 from rtloop.runtime.safety import IDLE, RUNNING
@@ -147,6 +148,10 @@ def test_the_tick_allocates_nothing_with_changes_arriving(tick: str) -> None:
     keep = [
         tracemalloc.Filter(False, tracemalloc.__file__),
         tracemalloc.Filter(False, threading.__file__, all_frames=True),
+        # numba's handling of each call's arguments, which tracemalloc cannot follow (40 to 440 blocks
+        # left for 40 calls, at random: one CI run failed on 426 against 407); the kernel's own
+        # allocations are counted below by numba's runtime instead
+        kernel_call_filter(),
     ]
 
     def run_paced(n: int, chunks: int = 40) -> None:
@@ -161,27 +166,36 @@ def test_the_tick_allocates_nothing_with_changes_arriving(tick: str) -> None:
                 done.wait(0.0005)
             h.run(n // chunks)
 
-    def kept_after(n: int) -> int:
+    def kept_after(n: int) -> tuple[int, int, int]:
+        """Python blocks kept, then numba's runtime's allocations and the frees it is short of."""
         gc.collect()
+        a0, f0 = nrt_counts()
         tracemalloc.start(12)
         before = tracemalloc.take_snapshot()
         run_paced(n)
         after = tracemalloc.take_snapshot()
         tracemalloc.stop()
+        a1, f1 = nrt_counts()
         diff = after.filter_traces(keep).compare_to(before.filter_traces(keep), "filename")
-        return sum(d.count_diff for d in diff)
+        return sum(d.count_diff for d in diff), a1 - a0, (a1 - a0) - (f1 - f0)
 
     th = threading.Thread(target=changer)
     th.start()
     try:
         run_paced(2000)
-        short, long = kept_after(1000), kept_after(6000)
+        (short, nrt_short, unfreed_short), (long, nrt_long, unfreed_long) = kept_after(1000), kept_after(6000)
     finally:
         done.set()
         th.join()
     # what a run keeps does not grow with its length: no allocation per tick (as `rtloop bench loop`
     # measures it), with a change applied every few ticks
     assert (long - short) / 5000 < 2e-3
+    # the kernels keep no array: every one numba's runtime made was freed
+    assert unfreed_short == 0 and unfreed_long == 0
+    if tick == "compiled":
+        # and the compiled tick makes none: what numba's runtime allocates follows the 40 calls, not the
+        # 5000 ticks more (the Python loop calls kernels every tick, and each call wraps its arrays)
+        assert (nrt_long - nrt_short) / 5000 < 2e-3
     assert int(h.plane.hdr[C.H_APPLIED]) > 100
 
 

@@ -19,6 +19,34 @@ if TYPE_CHECKING:
     from rtloop.bench.loop import LoopBench
 
 
+def kernel_call_filter() -> tracemalloc.Filter:
+    """A filter that leaves out the blocks made in C during the call into the compiled tick (the most
+    recent frame is the ``run_ticks(...)`` line of ``CompiledLoop._ticks``): numba's handling of the call's
+    arguments. tracemalloc keeps 40–440 of them (53–62 bytes each) for 40 calls, while numba's own
+    counters (:func:`nrt_counts`) show every allocation of the call freed; their number follows the
+    calls and rises and falls between measurements of either length, so they count nothing per tick."""
+    import inspect
+
+    from rtloop.runtime import compiled
+
+    lines, first = inspect.getsourcelines(compiled.CompiledLoop._ticks)
+    at = [first + i for i, line in enumerate(lines) if "= run_ticks(" in line]
+    if len(at) != 1:
+        raise RuntimeError(f"expected one call of run_ticks in CompiledLoop._ticks, found {len(at)}")
+    return tracemalloc.Filter(False, compiled.__file__, at[0])
+
+
+def nrt_counts() -> tuple[int, int]:
+    """numba's runtime's allocations and frees since its counters were switched on (here, at the first
+    call): every array a compiled kernel makes or is handed goes through them."""
+    # the module numba's own tests switch its counters on with (a C extension: no attribute stubs)
+    from numba.core.runtime import _nrt_python  # type: ignore[attr-defined]
+
+    if not _nrt_python.memsys_stats_enabled():
+        _nrt_python.memsys_enable_stats()
+    return int(_nrt_python.memsys_get_stats_alloc()), int(_nrt_python.memsys_get_stats_free())
+
+
 def allocation(bench: LoopBench, tmp: Path, tick: str = "python", control: bool = False) -> dict[str, Any]:
     """Blocks kept after runs of two lengths on the virtual clock (``tick``: ``python``, or ``auto`` for
     the compiled tick; the kernels' own memory is preallocated numpy arrays, and tracemalloc sees only
@@ -108,6 +136,7 @@ def allocation(bench: LoopBench, tmp: Path, tick: str = "python", control: bool 
         keep = [
             tracemalloc.Filter(False, tracemalloc.__file__),
             tracemalloc.Filter(False, threading.__file__, all_frames=True),
+            kernel_call_filter(),
         ]
         diff = after.filter_traces(keep).compare_to(before.filter_traces(keep), "filename")
         return sum(d.count_diff for d in diff), sum(d.size_diff for d in diff)
