@@ -145,8 +145,11 @@ def test_interrupted_commissioning_leaves_finished_stages_and_a_safe_output(tmp_
     out = tmp_path / "int"
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    # overruns do not fault this run: it tests a stop, and one CI run's excitation faulted on a burst of
+    # them (a fault ends the commissioning with exit 3, here before the signal was sent)
     cmd = [sys.executable, "-m", "rtloop", "commission", str(CONFIGS / "rig-pci1716.toml"), "--out", str(out),
-           "--set", "driver.backend='emulated'", "--set", "loop.clock='realtime'", "--json"]  # fmt: skip
+           "--set", "driver.backend='emulated'", "--set", "loop.clock='realtime'",
+           "--set", "loop.max_consecutive_overruns=0", "--json"]  # fmt: skip
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 300
@@ -159,12 +162,13 @@ def test_interrupted_commissioning_leaves_finished_stages_and_a_safe_output(tmp_
             time.sleep(0.1)
         assert _has_ticks(played)
         time.sleep(0.5)
-        proc.send_signal(signal.SIGINT)
+        if proc.poll() is None:  # else it ended by itself: the status and output below say how
+            proc.send_signal(signal.SIGINT)
         stdout, stderr = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 130, stderr
+    assert proc.returncode == 130, f"{stdout[-1500:]}\n{stderr[-1500:]}"
     summary = json.loads(stdout)
     assert summary["outcome"] == "interrupted" and "safe_v" in summary["detail"]
     assert summary["stages_done"] == ["probe"]

@@ -75,13 +75,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     handler: Handler = args.handler
     as_json = bool(getattr(args, "json", False) or getattr(args, "json_first", False))
     try:
-        return handler(args)
+        status = handler(args)
     except BadInputError as exc:
         emit_bad_input(exc, as_json)
-        return exc.exit_code
+        status = exc.exit_code
     except KeyboardInterrupt:
         emit_error("interrupted", None, "interrupted", as_json)
-        return EXIT_INTERRUPTED
+        status = EXIT_INTERRUPTED
     except RtloopError as exc:
         emit_error("fault" if exc.exit_code == 3 else "error", None, str(exc), as_json)
-        return exc.exit_code
+        status = exc.exit_code
+    if common.PROCESS_ENTRY:
+        common.keep_exit_status(status)
+    return status

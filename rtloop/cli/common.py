@@ -4,8 +4,12 @@
 from __future__ import annotations
 
 import argparse
+import atexit
+import contextlib
 import json
 import math
+import os
+import signal
 import sys
 from typing import Any, NoReturn
 
@@ -18,6 +22,22 @@ PROCESS_ENTRY = False
 no argv given), not inside another program (tests call it with an argv); a command may then leave with
 ``os._exit`` once its output is out (``rtloop run`` does)."""
 """The arguments of the command being run (set by :func:`rtloop.cli.main`)."""
+
+
+def keep_exit_status(status: int) -> None:
+    """From here the process only exits, with ``status``. A SIGINT now (a Ctrl-C as a command ends) ends it
+    at once with that status. Python gives SIGINT back its default action early in its exit, before it
+    unloads its modules, and a SIGINT then killed the process: the status a script reads (3 for a fault,
+    say) became death by SIGINT, with nothing printed. The last exit handler ignores SIGINT instead."""
+
+    def leave(signum: int, frame: object) -> None:
+        with contextlib.suppress(Exception):
+            sys.stdout.flush()
+            sys.stderr.flush()
+        os._exit(status)
+
+    signal.signal(signal.SIGINT, leave)
+    atexit.register(signal.signal, signal.SIGINT, signal.SIG_IGN)  # after the threads are joined
 
 
 def wants_json() -> bool:
