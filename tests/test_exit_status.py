@@ -11,12 +11,17 @@ import textwrap
 
 from tests.conftest import ROOT
 
-# a global of the script's __main__: Python destroys it as it unloads its modules, after its own signal
-# handling is gone, and it sends the process a SIGINT then
+# SIGINT handled as Python sets it up when started from a terminal (a child of a background job starts
+# with SIGINT ignored, and Python leaves it so); then a global of the script's __main__, which Python
+# destroys as it unloads its modules, after its own signal handling is gone, and which sends the process
+# a SIGINT then
 LATE = """
 import os, signal, sys, time
+signal.signal(signal.SIGINT, signal.default_int_handler)
 class Late:
     def __del__(self):
+        sys.stderr.write("SIGINT sent at exit\\n")
+        sys.stderr.flush()
         os.kill(os.getpid(), signal.SIGINT)
         time.sleep(0.05)
 late = Late()
@@ -37,10 +42,10 @@ def test_a_sigint_as_the_process_unloads_keeps_the_commands_status() -> None:
     r = _python(LATE + command + "runpy.run_module('rtloop', run_name='__main__')")
     assert r.returncode == 2, r.stderr
     lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and "/nonexistent/rig.toml" in lines[0]
+    assert len(lines) == 2 and "/nonexistent/rig.toml" in lines[0] and lines[1] == "SIGINT sent at exit"
     # without rtloop's entry point (the same exit with the same signal) the process dies of it
     bare = _python(LATE + "sys.exit(2)")
-    assert bare.returncode == -2
+    assert bare.returncode == -2 and bare.stderr == "SIGINT sent at exit\n"
 
 
 def test_a_sigint_while_threads_are_joined_leaves_at_once_with_the_status() -> None:
