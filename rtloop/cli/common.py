@@ -28,7 +28,7 @@ def keep_exit_status(status: int) -> None:
     """From here the process only exits, with ``status``. A SIGINT now (a Ctrl-C as a command ends) ends it
     at once with that status. Python gives SIGINT back its default action early in its exit, before it
     unloads its modules, and a SIGINT then killed the process: the status a script reads (3 for a fault,
-    say) became death by SIGINT, with nothing printed. The last exit handler ignores SIGINT instead."""
+    say) became death by SIGINT, with nothing printed. From the exit handlers on, SIGINT is ignored."""
 
     def leave(signum: int, frame: object) -> None:
         with contextlib.suppress(Exception):
@@ -37,7 +37,8 @@ def keep_exit_status(status: int) -> None:
         os._exit(status)
 
     signal.signal(signal.SIGINT, leave)
-    atexit.register(signal.signal, signal.SIGINT, signal.SIG_IGN)  # after the threads are joined
+    # registered last, so run first of the exit handlers: after the threads are joined
+    atexit.register(signal.signal, signal.SIGINT, signal.SIG_IGN)
 
 
 def wants_json() -> bool:
