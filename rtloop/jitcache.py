@@ -58,22 +58,22 @@ def kernel(fn: Any = None, /, *, internal: bool = False, **options: Any) -> Any:
     return build if fn is None else build(fn)
 
 
-class CompileCount:
-    """How many kernels this process has compiled since it was made (numba's compile events: one per
-    kernel it finishes, callees and numba's own implementations included) until :meth:`close`."""
+class CompileEvents:
+    """Calls ``on_start(data)`` and ``on_end(data)`` for each kernel numba starts and finishes compiling in
+    this process (its ``numba:compile`` events; ``data`` holds the ``dispatcher`` and its ``args`` types),
+    from the compiling thread, until :meth:`close`."""
 
-    def __init__(self) -> None:
+    def __init__(self, on_start: Any = None, on_end: Any = None) -> None:
         from numba.core import event
-
-        self.count = 0  # incremented by the compiling thread only
-        counted = self
 
         class Listener(event.Listener):
             def on_start(self, ev: Any) -> None:
-                pass
+                if on_start is not None:
+                    on_start(ev.data)
 
             def on_end(self, ev: Any) -> None:
-                counted.count += 1
+                if on_end is not None:
+                    on_end(ev.data)
 
         self.listener = Listener()
         event.register("numba:compile", self.listener)
@@ -82,6 +82,18 @@ class CompileCount:
         from numba.core import event
 
         event.unregister("numba:compile", self.listener)
+
+
+class CompileCount(CompileEvents):
+    """How many kernels this process has compiled since it was made (one per kernel numba finishes,
+    callees and numba's own implementations included) until :meth:`close`."""
+
+    def __init__(self) -> None:
+        self.count = 0  # incremented by the compiling thread only
+        super().__init__(on_end=self._ended)
+
+    def _ended(self, data: Any) -> None:
+        self.count += 1
 
 
 _INTERNAL: dict[type, type] = {}

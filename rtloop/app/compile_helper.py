@@ -71,27 +71,21 @@ class CompileHelper:
     def sending_tick_types(self, tick: Any) -> Iterator[None]:
         """Within: the first time numba starts compiling the dispatcher ``tick``, send the helper the
         argument types (step 2 of the module docstring)."""
-        from numba.core import event
+        from rtloop.jitcache import CompileEvents
 
-        helper = self
+        sent = False
 
-        class Listener(event.Listener):
-            sent = False
+        def started(data: Any) -> None:
+            nonlocal sent
+            if not sent and data.get("dispatcher") is tick:
+                sent = True
+                self._send(tuple(data["args"]))
 
-            def on_start(self, ev: Any) -> None:
-                if not self.sent and ev.data.get("dispatcher") is tick:
-                    self.sent = True
-                    helper._send(tuple(ev.data["args"]))
-
-            def on_end(self, ev: Any) -> None:
-                pass
-
-        listener = Listener()
-        event.register("numba:compile", listener)
+        events = CompileEvents(on_start=started)
         try:
             yield
         finally:
-            event.unregister("numba:compile", listener)
+            events.close()
 
     def _read(self, timeout_s: float) -> bool:
         """Take what the helper wrote within ``timeout_s``; False at its end of output."""
