@@ -24,8 +24,10 @@ class _CRange(ctypes.Structure):
     _fields_ = [("min", ctypes.c_double), ("max", ctypes.c_double), ("unit", ctypes.c_uint)]
 
 
-def load_library(name: str = LIBRARY_NAME) -> ctypes.CDLL:
-    """libcomedi with the argument and result types of every function used here declared."""
+def load_library(name: str | None = None) -> ctypes.CDLL:
+    """libcomedi (``name``, else :data:`LIBRARY_NAME`) with the argument and result types of every function
+    used here declared."""
+    name = name or LIBRARY_NAME
     try:
         lib = ctypes.CDLL(name)
     except OSError:

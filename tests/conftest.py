@@ -32,3 +32,11 @@ def run_cli(*args: str, timeout: float = 120.0, cwd: Path | None = None) -> subp
 @pytest.fixture
 def cli() -> object:
     return run_cli
+
+
+@pytest.fixture(scope="session")
+def fake_comedi(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The fake ``libcomedi.so.0`` (``tests/fake_comedi_lib.py``), built once; skips without ``cc``."""
+    from tests.fake_comedi_lib import build_or_skip  # imported here: conftest needs nothing of it up front
+
+    return build_or_skip(tmp_path_factory.mktemp("fake_comedi"))
