@@ -100,7 +100,9 @@ class Pci1716Settings(DriverSettings):
     ao_range_v: Span = Field((0.0, 10.0), description="card output range to select (V at the card)")
     ai_x_channel: int = Field(0, ge=0, description="AI channel of the displacement sensor")
     ai_x_range_v: Span = Field((-10.0, 10.0), description="AI range for the displacement sensor (V)")
-    ai_f_channel: int | None = Field(1, ge=0, description="AI channel of the load cell; none: no load cell")
+    ai_f_channel: int | None = Field(
+        None, ge=0, description="AI channel of the load cell; left out: no load cell wired"
+    )
     ai_f_range_v: Span = Field((-10.0, 10.0), description="AI range for the load cell (V)")
     ai_aref: Literal["ground", "common", "diff", "other"] = Field(
         "ground", description="analog reference of the AI channels (diff: even channels only)"

@@ -51,7 +51,7 @@ def _driver(
 ) -> tuple[Pci1716Driver, Clock, FirstOrderPlant]:
     clock = clock or Clock()
     plant = plant or FirstOrderPlant()
-    s = Pci1716Settings.model_validate({"backend": "emulated", **settings})
+    s = Pci1716Settings.model_validate({"backend": "emulated", "ai_f_channel": 1, **settings})
     return Pci1716Driver(s, DriverContext(now=clock, plant=BuiltPlant(plant))), clock, plant
 
 
