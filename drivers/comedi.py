@@ -135,6 +135,19 @@ class Libcomedi:
     def errno(self) -> int:
         return int(self.lib.comedi_errno())
 
+    def compiled_calls(self) -> tuple[int, int, int]:
+        """The open ``comedi_t *`` and the C addresses of ``comedi_data_read`` and ``comedi_data_write``,
+        for the compiled tick (``rtloop.runtime.daq_io``), which calls them without ctypes."""
+        if self._dev is None:
+            raise TransportError("compiled_calls() before comedi_open")
+        addr = [
+            ctypes.cast(fn, ctypes.c_void_p).value
+            for fn in (self.lib.comedi_data_read, self.lib.comedi_data_write)
+        ]
+        if not all(addr):
+            raise TransportError("libcomedi gave no address for comedi_data_read or comedi_data_write")
+        return int(self._dev), int(addr[0] or 0), int(addr[1] or 0)
+
     def strerror(self, errnum: int) -> str:
         msg = self.lib.comedi_strerror(errnum)
         return msg.decode(errors="replace") if msg else f"comedi error {errnum}"

@@ -38,6 +38,7 @@ from drivers.base import (
     Measurement,
     TransportError,
 )
+from drivers.pci1716_io import DaqIO, ao_code
 from drivers.protocols.comedi import (
     AREFS,
     COMEDI_SUBD_AI,
@@ -45,7 +46,6 @@ from drivers.protocols.comedi import (
     UNIT_VOLT,
     ComediBackend,
     ComediRange,
-    from_phys,
     to_phys,
 )
 from drivers.registry import Plugins, UnknownPlugin
@@ -327,16 +327,30 @@ class Pci1716Driver(Driver):
             raise TransportError(f"{self.s.device}: write before open")
         lim = self._limits
         gain = self.s.amp_gain_v_per_v
-        code = from_phys(lim.clamp(volts) / gain, co.range, co.maxdata)
-        # rounding to the nearest code may step half an LSB past a limit that is not a code boundary
-        out_v = to_phys(code, co.range, co.maxdata) * gain
-        if out_v > lim.u_max_v and code > 0:
-            code -= 1
-        elif out_v < lim.u_min_v and code < co.maxdata:
-            code += 1
+        code = ao_code(volts, lim.u_min_v, lim.u_max_v, gain, co.range.min, co.range.max, co.maxdata)
         if be.data_write(co.subdevice, co.channel, co.range_index, 0, code) < 0:
             raise self._error(f"comedi_data_write(subdevice {co.subdevice}, channel {co.channel})")
         self.u_written_v = to_phys(code, co.range, co.maxdata) * gain
+
+    # ------------------------------------------------------------------ the compiled tick
+    def compiled_io_unavailable(self) -> str:
+        """Why the compiled tick cannot run this card (``rtloop.runtime.compiled``), or "" when it can:
+        open, on a back-end whose calls have C addresses (the real library: ``drivers.comedi.Libcomedi``).
+        The card emulator answers in Python, so it keeps the Python loop."""
+        if not self.is_open:
+            return "the DAQ card is not open"
+        if not callable(getattr(self.backend, "compiled_calls", None)):
+            return f"the DAQ card's back-end {self.s.backend!r} answers in Python, not through libcomedi"
+        return ""
+
+    def compiled_io(self, scratch: bool = False) -> DaqIO:
+        """The card's figures for ``rtloop.runtime.daq_io`` (``scratch``: a copy that calls nothing, to
+        compile the kernels on)."""
+        be = self.backend
+        calls = getattr(be, "compiled_calls", None)
+        if be is None or self._ao is None or not callable(calls):
+            raise TransportError(f"{self.s.device}: compiled_io() on a card that is not open on libcomedi")
+        return DaqIO(self, calls(), scratch=scratch)
 
     # ------------------------------------------------------------------ introspection
     def describe(self) -> dict[str, object]:

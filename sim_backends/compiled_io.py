@@ -158,6 +158,10 @@ class SimIO:
         self.io[IO_HAS_LOAD] = 1.0 if plant.has_load_sensor else 0.0
         self.io[IO_HAS_WAVE] = 1.0 if plant._load_wave is not None else 0.0
 
+    def args(self) -> tuple[Any, ...]:
+        """``io, p, s, load_wave, rng`` of ``run_ticks`` (and of :func:`sim_read`)."""
+        return self.io, self.p, self.s, self.load_wave, self.rng
+
     def finish(self, now_s: float, x_um: float, f_n: float, status: int) -> None:
         """Back to the Python driver: its command, the time of its last read and its sample."""
         if self.scratch:

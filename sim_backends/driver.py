@@ -230,16 +230,21 @@ class SimDriver(Driver):
         )
 
     # ------------------------------------------------------------------------------ the compiled tick
-    def compiled_io_available(self) -> bool:
-        """True when the compiled tick can run this driver (``rtloop.runtime.compiled``): open, no fault
-        injection (that stays in Python, where the tests put it) and a load signal with a compiled form."""
+    def compiled_io_unavailable(self) -> str:
+        """Why the compiled tick cannot run this driver (``rtloop.runtime.compiled``), or "" when it can:
+        open, no fault injection (that stays in Python, where the tests put it) and a load signal with a
+        compiled form."""
         from rtloop.signals.compiled import pack
 
         s = self._sim
         injected = (s.inject_nan_at_s, s.inject_stuck_at_s, s.inject_timeout_at_s)
-        if self.plant is None or any(v is not None for v in injected):
-            return False
-        return pack(self.plant._load_wave) is not None
+        if self.plant is None:
+            return "the simulated driver is not open"
+        if any(v is not None for v in injected):
+            return "the simulated driver injects faults"
+        if pack(self.plant._load_wave) is None:
+            return "the simulated load signal has no compiled form"
+        return ""
 
     def compiled_io(self, scratch: bool = False) -> SimIO:
         """The plant's arrays and this driver's figures for :mod:`sim_backends.compiled_io` (``scratch``:

@@ -114,7 +114,9 @@ stack, inside = [], []
 class Listener(event.Listener):
     def on_start(self, ev):
         f = ev.data["dispatcher"].py_func
-        if stack and f.__module__.split(".")[0] in ("rtloop", "sim_backends", "drivers"):
+        # ours, but not the driver's dispatch shims (one call each), which numba types inside the tick
+        shim = f.__qualname__.split(".")[0] in ("_driver_read", "_driver_write")
+        if stack and not shim and f.__module__.split(".")[0] in ("rtloop", "sim_backends", "drivers"):
             inside.append(f"{f.__module__}.{f.__qualname__} {ev.data['args']}")
         stack.append(f)
     def on_end(self, ev):
@@ -125,25 +127,37 @@ print("\n".join(inside))
 """
 
 
-def test_the_compile_helpers_list_covers_every_kernel_the_tick_calls(tmp_path: Path) -> None:
-    """With the kernels of ``callee_signatures`` compiled first, compiling the tick itself compiles none
-    of ours (an omitted callee, or one listed with other types than the tick calls it with, would be)."""
+def assert_callees_cover(arg_types: tuple[Any, ...], tmp_path: Path) -> None:
+    """In a fresh process with an empty cache: with the kernels of ``callee_signatures(arg_types)``
+    compiled first, compiling ``run_ticks`` on ``arg_types`` compiles none of ours."""
     import os
     import pickle
     import subprocess
     import sys
 
-    from rtloop.runtime.compiled_tick import run_ticks
     from tests.conftest import ROOT
+
+    env = dict(os.environ, PYTHONPATH=str(ROOT), NUMBA_CACHE_DIR=str(tmp_path / "cold"))
+    env.pop("RTLOOP_JITCACHE_DIR", None)
+    proc = subprocess.run(
+        [sys.executable, "-c", _COVERED, pickle.dumps(tuple(arg_types)).hex()],
+        capture_output=True, text=True, env=env, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.strip() == "", proc.stdout
+
+
+def test_the_compile_helpers_list_covers_every_kernel_the_tick_calls(tmp_path: Path) -> None:
+    """With the kernels of ``callee_signatures`` compiled first, compiling the tick itself compiles none
+    of ours (an omitted callee, or one listed with other types than the tick calls it with, would be).
+    The simulated rig's specialisations; the DAQ card's: tests/test_compiled_daq.py."""
+    from numba.core import types
+
+    from rtloop.runtime.compiled_tick import run_ticks
 
     rig = load_rig(embedded_rig(), [*VIRTUAL, "loop.tick='auto'"])
     assert run_rig(rig, quiet=True)[0]["tick"] == "compiled"
-    for arg_types in run_ticks.signatures:  # this run's, and any other this process has loaded
-        env = dict(os.environ, PYTHONPATH=str(ROOT), NUMBA_CACHE_DIR=str(tmp_path / "cold"))
-        env.pop("RTLOOP_JITCACHE_DIR", None)
-        proc = subprocess.run(
-            [sys.executable, "-c", _COVERED, pickle.dumps(tuple(arg_types)).hex()],
-            capture_output=True, text=True, env=env, timeout=600,
-        )  # fmt: skip
-        assert proc.returncode == 0, proc.stderr[-2000:]
-        assert proc.stdout.strip() == "", proc.stdout
+    sims = [sig for sig in run_ticks.signatures if not isinstance(sig[4], types.NoneType)]
+    assert sims
+    for arg_types in sims:  # this run's, and any other this process has loaded
+        assert_callees_cover(tuple(arg_types), tmp_path)

@@ -132,6 +132,12 @@ def _is_kernel(deco: ast.expr) -> bool:
     )
 
 
+def _is_overload(deco: ast.expr) -> bool:
+    """numba's ``@overload(...)``: the implementations it returns are compiled into their callers."""
+    f = deco.func if isinstance(deco, ast.Call) else deco
+    return isinstance(f, ast.Name) and f.id == "overload"
+
+
 def _is_internal(deco: ast.expr) -> bool:
     return (
         _is_kernel(deco)
@@ -149,8 +155,8 @@ CPython wrapper either), never to call them: ``rtloop.runtime.compiled_tick.call
 
 def test_no_python_code_calls_an_internal_kernel() -> None:
     """A kernel compiled without its CPython wrapper (``kernel(internal=True)``) is named only inside other
-    kernels' bodies, in the package and in the tests and benchmarks alike (this file's test of the refusal
-    apart), and in :data:`COMPILES_ONLY`."""
+    kernels' bodies (numba overloads' implementations count), in the package and in the tests and
+    benchmarks alike (this file's test of the refusal apart), and in :data:`COMPILES_ONLY`."""
     root = Path(__file__).resolve().parents[1]
     trees = {
         p: ast.parse(p.read_text())
@@ -169,7 +175,11 @@ def test_no_python_code_calls_an_internal_kernel() -> None:
 
     def visit(node: ast.AST, in_kernel: bool) -> None:
         if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
-            inside = any(_is_kernel(d) for d in node.decorator_list) or node.name in COMPILES_ONLY
+            inside = (  # a function defined in one of those (an overload's implementation) too
+                in_kernel
+                or any(_is_kernel(d) or _is_overload(d) for d in node.decorator_list)
+                or node.name in COMPILES_ONLY
+            )
             for d in node.decorator_list:
                 visit(d, in_kernel)
             for b in node.body:

@@ -55,6 +55,18 @@ def to_phys(code: int, rng: ComediRange, maxdata: int, oor_nan: bool = False) ->
 
     ``oor_nan``: libcomedi's ``COMEDI_OOR_NAN`` behaviour, nan for the end codes ``0`` and ``maxdata``.
     """
+    return code_to_phys(code, rng.min, rng.max, maxdata, oor_nan)
+
+
+def from_phys(value: float, rng: ComediRange, maxdata: int) -> int:
+    """Sample code for physical ``value`` on range ``rng`` (``comedi_from_phys``): nearest code, clipped
+    to ``[0, maxdata]``; nan gives code 0 as in C (every comparison with nan is false)."""
+    return phys_to_code(value, rng.min, rng.max, maxdata)
+
+
+def code_to_phys(code: int, rmin: float, rmax: float, maxdata: int, oor_nan: bool) -> float:
+    """:func:`to_phys` on the range ``[rmin, rmax]``, in scalars only, so that the compiled tick's read
+    (``rtloop.runtime.daq_io``) compiles this very function."""
     if maxdata == 0:
         return math.nan
     if oor_nan and (code == 0 or code == maxdata):
@@ -62,17 +74,16 @@ def to_phys(code: int, rng: ComediRange, maxdata: int, oor_nan: bool = False) ->
     # the same operations in the same order as lib/range.c, so the result is bit-identical
     x = float(code)
     x /= float(maxdata)
-    x *= rng.max - rng.min
-    x += rng.min
+    x *= rmax - rmin
+    x += rmin
     return x
 
 
-def from_phys(value: float, rng: ComediRange, maxdata: int) -> int:
-    """Sample code for physical ``value`` on range ``rng`` (``comedi_from_phys``): nearest code, clipped
-    to ``[0, maxdata]``; nan gives code 0 as in C (every comparison with nan is false)."""
+def phys_to_code(value: float, rmin: float, rmax: float, maxdata: int) -> int:
+    """:func:`from_phys` on the range ``[rmin, rmax]``, in scalars only (see :func:`code_to_phys`)."""
     if maxdata == 0:
         return 0
-    s = (value - rng.min) / (rng.max - rng.min) * float(maxdata)
+    s = (value - rmin) / (rmax - rmin) * float(maxdata)
     if s < 0.0:
         return 0
     if s > float(maxdata):

@@ -24,12 +24,14 @@ gains, a controller switch with its bumpless transfer and blend, reference chang
 free; every tick's row goes into the stream ring; ``--wait-start`` ticks with the supervisor idle;
 ``--duration 0`` runs until stopped.
 
-Which runs get it (:func:`compiled_loop_for`): the simulated driver without fault injection, the rig's
-controllers with compiled forms (MRAC, feedforward, PID: all of them) and a reference with a compiled form
-(sine, multisine, triangle, steps, constant; under the control plane also any reference whose kind is
-live). Everything else keeps the Python loop, and the daemon says why (the summary's ``tick_why`` and,
-where the simulated driver could have had it, a warning): serial and CAN drivers (pyserial, python-can),
-the emulated DAQ card, a chirp or a file as the reference, fault injection. ``[loop] tick = "python"``
+Which runs get it (:func:`compiled_loop_for`): the simulated driver without fault injection or the DAQ
+card on the real libcomedi (the kernel calls ``comedi_data_read`` and ``comedi_data_write`` at their C
+addresses: :mod:`rtloop.runtime.daq_io`), the rig's controllers with compiled forms (MRAC, feedforward,
+PID: all of them) and a reference with a compiled form (sine, multisine, triangle, steps, constant; under
+the control plane also any reference whose kind is live). Everything else keeps the Python loop, and the
+daemon says why (the summary's ``tick_why`` and, where the driver has a compiled form that this run
+cannot use, a warning): serial and CAN drivers (pyserial, python-can), the emulated DAQ card (its back-end
+answers in Python), a chirp or a file as the reference, fault injection. ``[loop] tick = "python"``
 forces the Python loop.
 
 On the real-time clock the kernel runs in its own thread ("rtloop-tick"), with the real-time settings
@@ -39,6 +41,7 @@ stop request's flag array that the kernel reads every tick.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
 from collections.abc import Callable
@@ -46,6 +49,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from drivers.base import DriverError
 from rtloop.control.bank import new_lc, pack_bank, scratch_bank
 from rtloop.runtime import compiled_tick as K
 from rtloop.runtime.clock import Clock, RealtimeClock, VirtualClock
@@ -255,9 +259,14 @@ class CompiledLoop:
         ls, lf = self.ls, self.lf
         sup, rec, stop, res = self.supervisor, self.recorder, self.stop, self.result
         io = self.driver.compiled_io()  # type: ignore[attr-defined]
+        dargs = io.args()  # the driver's arrays (p None: the DAQ card's)
         if self._catch_up:
             self._catch_up = False
-            sim_read(io.io, io.p, io.s, io.load_wave, io.rng, self.clock.now_s())
+            if dargs[1] is not None:
+                sim_read(*dargs, self.clock.now_s())
+            else:  # a card: the daemon's read before the Python loop, the same calls (the first tick's
+                with contextlib.suppress(DriverError):  # read reports a failure)
+                    self.driver.read()
         self._sync_clock_in()
         if ls[K.L_ORIGIN] < 0:
             ls[K.L_ORIGIN] = self.clock.now_ns()
@@ -278,7 +287,7 @@ class CompiledLoop:
         period = self.period_ns
         while True:
             event = run_ticks(
-                ls, lf, self.ts, io.io, io.p, io.s, io.load_wave, io.rng, *plane_args,
+                ls, lf, self.ts, *dargs, *plane_args,
                 sup.st, sup.prm, ring[0], ring[1], ring[2], jit.hist, jit.stats, jit.counters,
                 stop.flag, rec_flag, probe, self._ru, self._buf,
             )  # fmt: skip
@@ -298,6 +307,11 @@ class CompiledLoop:
                 )
             if event & K.E_RECORDER and rec is not None and rec.error is not None:
                 sup.trip("recorder", t_s, rec.error)
+            if event & K.E_DRIVER:  # as FixedRateLoop on a DriverError: trip, and the loop ends here
+                where, exc = io.error()
+                sup.trip("driver_error", t_s, f"{where}: {type(exc).__name__}: {exc}")
+                ended_by = "driver_error"
+                break
             # ---- end of run: as FixedRateLoop
             state = int(sup.st[0])
             if state == STOPPED:
@@ -364,7 +378,7 @@ class CompiledLoop:
         plane_args = self.plane.args(scratch=True)
         plane_ack(plane_args[6].copy(), plane_args[-1], 0, 0.0)  # and a command's acknowledgement
         run_ticks(
-            ls, self.lf.copy(), self.ts, io.io, io.p, io.s, io.load_wave, io.rng, *plane_args,
+            ls, self.lf.copy(), self.ts, *io.args(), *plane_args,
             st, self.supervisor.prm.copy(), ring[0], ring[1], ring[2], jit.hist, jit.stats, jit.counters,
             np.zeros(2, dtype=np.int64), np.zeros(1, dtype=np.int64),
             self.probe[:0] if self.probe is not None else None, self._ru, self._buf,
@@ -393,8 +407,9 @@ def compiled_loop_for(
         return None, f"the clock {type(clock).__name__} has no compiled form"
     if not callable(getattr(driver, "compiled_io", None)):
         return None, f"the driver {type(driver).__name__} has no compiled form"
-    if not driver.compiled_io_available():  # type: ignore[attr-defined]
-        return None, "the simulated driver injects faults, or its load signal has no compiled form"
+    unavailable = driver.compiled_io_unavailable()  # type: ignore[attr-defined]
+    if unavailable:
+        return None, unavailable
     if control is not None:
         ctl, lr = control.controller, control.reference
         if lr.wave is None:
@@ -429,6 +444,7 @@ def _tick_modules() -> tuple[Any, ...]:
         "rtloop.runtime.native", "rtloop.telemetry.recorder", "rtloop.signals.compiled",
         "sim_backends.compiled_io", "sim_backends.plant", "sim_backends.amplifier", "sim_backends.hysteresis",
         "sim_backends.creep", "sim_backends.mechanics", "sim_backends.sensor", "sim_backends.discrete",
+        "rtloop.runtime.daq_io", "drivers.pci1716_io", "drivers.protocols.comedi",
     )  # fmt: skip
     return tuple(sys.modules[n] for n in names if n in sys.modules)
 

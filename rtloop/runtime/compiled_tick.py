@@ -19,8 +19,12 @@ import inspect
 import math
 from typing import Any
 
+from numba.core import types
+from numba.extending import overload
+
 from rtloop.control.bank import bank_e, bank_step, bank_x_m
 from rtloop.jitcache import kernel
+from rtloop.runtime.daq_io import daq_read, daq_write
 from rtloop.runtime.jitter import _SKIPPED, _observe
 from rtloop.runtime.native import _mono_ns, _probe_stats, _sleep_until_ns
 from rtloop.runtime.plane_kernels import (
@@ -81,7 +85,7 @@ F_SUM_SQ, F_SUM_ABS, F_SUM_SQ_M, F_SUM_ABS_M, F_PREV_COMPUTE_US, F_T_S, F_X, F_F
 F_TRACK_FROM = 9
 N_LF = 10
 # event bits (ls[L_EVENT]): why the kernel returned
-E_TRANSITION, E_OVERRUN_FAULT, E_RECORDER, E_END_CHECK, E_PLANE = 1, 2, 4, 8, 16
+E_TRANSITION, E_OVERRUN_FAULT, E_RECORDER, E_END_CHECK, E_PLANE, E_DRIVER = 1, 2, 4, 8, 16, 32
 
 
 @kernel(nogil=True, internal=True)
@@ -130,6 +134,63 @@ def _wait_until(ls: Any, ts: Any, deadline_ns: int, probe: Any, ru: Any, buf: An
     return now - clock0
 
 
+def driver_read(io: Any, p: Any, s: Any, load_wave: Any, rng: Any, now_s: float) -> tuple[float, float, int]:
+    """The driver's read in :func:`run_ticks`: :func:`sim_read`, or with ``p`` None :func:`daq_read`
+    (x_um, f_n, status; status -1: a card call failed). Compiled kernels only (:func:`_driver_read`)."""
+    raise TypeError("driver_read is the compiled tick's: call sim_read or daq_read")
+
+
+def driver_write(io: Any, p: Any, s: Any, u: float) -> int:
+    """The driver's write of ``u`` (V) in :func:`run_ticks`: :func:`sim_write`, or with ``p`` None
+    :func:`daq_write`; 0, or -1 when a card call failed. Compiled kernels only."""
+    raise TypeError("driver_write is the compiled tick's: call sim_write or daq_write")
+
+
+# The driver is chosen by the type of ``p`` when numba types the call, so each driver's specialisation of
+# the tick compiles its own driver's kernels and never the other's (numba's pruning of ``p is None``
+# drops a branch only where ``p`` is None, not where it is an array).
+@overload(driver_read, jit_options={"nogil": True})
+def _driver_read(io: Any, p: Any, s: Any, load_wave: Any, rng: Any, now_s: Any) -> Any:
+    # the implementations' parameters must be the overload's, annotations included (numba compares them)
+    if isinstance(p, types.NoneType):
+
+        def card(io: Any, p: Any, s: Any, load_wave: Any, rng: Any, now_s: Any) -> Any:
+            return daq_read(io, s, load_wave)
+
+        return card
+
+    def sim(io: Any, p: Any, s: Any, load_wave: Any, rng: Any, now_s: Any) -> Any:
+        return sim_read(io, p, s, load_wave, rng, now_s)
+
+    return sim
+
+
+@overload(driver_write, jit_options={"nogil": True})
+def _driver_write(io: Any, p: Any, s: Any, u: Any) -> Any:
+    if isinstance(p, types.NoneType):
+
+        def card(io: Any, p: Any, s: Any, u: Any) -> Any:
+            return daq_write(io, s, u)
+
+        return card
+
+    def sim(io: Any, p: Any, s: Any, u: Any) -> Any:
+        sim_write(io, u)
+        return 0
+
+    return sim
+
+
+@kernel(nogil=True, internal=True)
+def _driver_event(ls: Any, lf: Any, t_s: float, now_s: float) -> int:
+    """Return ``E_DRIVER``, with the bits already in ``ls[L_EVENT]``, from the tick at ``t_s``: a card
+    call failed."""
+    lf[F_T_S] = t_s
+    lf[F_NOW_S] = now_s
+    ls[L_EVENT] |= E_DRIVER
+    return ls[L_EVENT]
+
+
 @kernel(nogil=True)
 def run_ticks(
     ls: Any,
@@ -168,7 +229,12 @@ def run_ticks(
 ) -> int:
     """Ticks until an event (see the module docstring); returns the event bits, also in ``ls[L_EVENT]``.
     With ``ls[L_RESUME]`` set it first finishes the tick it returned from with ``E_PLANE`` (no wait, no
-    read: the ones it saved)."""
+    read: the ones it saved).
+
+    ``io, p, s, load_wave, rng``: the driver's arrays. The simulated plant's (``SimIO.args``), or, with
+    ``p`` None, the DAQ card's (``DaqIO.args``: its floats, None, its ints, the sample buffer, None);
+    numba prunes the other driver's branch, so each has its own specialisation. A card call that fails
+    returns ``E_DRIVER`` from that tick, before anything of it is recorded."""
     period = ls[L_PERIOD]
     origin = ls[L_ORIGIN]
     duration = ls[L_DURATION]
@@ -184,7 +250,10 @@ def run_ticks(
             t_s = wake * 1e-9
             # ---- read (the driver's context.now() is the clock's now_s)
             now_s = _now(ls, ts) * 1e-9
-            x, f, status = sim_read(io, p, s, load_wave, rng, now_s)
+            x, f, status = driver_read(io, p, s, load_wave, rng, now_s)
+            if status < 0:  # the card failed: Python trips the supervisor with the driver's error
+                ls[L_EVENT] = 0
+                return _driver_event(ls, lf, t_s, now_s)
             lf[F_X] = x  # the live status reads these between events
             lf[F_F] = f
             t0 = _mono_ns(ts)
@@ -228,7 +297,9 @@ def run_ticks(
         event = E_TRANSITION if st[S_FLAGS] >= FLAG_TRANSITION else 0
         t1 = _mono_ns(ts)
         # ---- write
-        sim_write(io, u)
+        if driver_write(io, p, s, u) < 0:
+            ls[L_EVENT] = event  # a transition to take before the trip
+            return _driver_event(ls, lf, t_s, now_s)
         t2 = _mono_ns(ts)
         # ---- record
         x_m = bank_x_m(bank, kinds, lc)
@@ -316,13 +387,22 @@ def callee_signatures(arg_types: tuple[Any, ...]) -> list[tuple[Any, tuple[Any, 
     a = dict(zip(inspect.signature(run_ticks.py_func).parameters, arg_types, strict=True))
     f8, i8, b1 = types.float64, types.int64, types.boolean
     bank = (a["bank"], a["kinds"], a["lc"])
+    write: list[tuple[Any, tuple[Any, ...]]]
+    read: list[tuple[Any, tuple[Any, ...]]]
+    if isinstance(a["p"], types.NoneType):  # the DAQ card's specialisation (see driver_read)
+        write = [(daq_write, (a["io"], a["s"], f8))]
+        read = [(daq_read, (a["io"], a["s"], a["load_wave"]))]
+    else:
+        write = [(sim_write, (a["io"], f8))]
+        read = [(sim_read, (a["io"], a["p"], a["s"], a["load_wave"], a["rng"], f8))]
     return [
         (_observe, (a["hist"], a["stats"], a["counters"], i8, i8, i8, b1)),
         (push_tick, (a["ring"], a["rcnt"], *[f8] * 9)),
         (append_tick, (a["rdata"], a["rlen"], a["rrs"], f8, i8, *[f8] * 10)),
         (bank_e, bank),
         (bank_x_m, bank),
-        (sim_write, (a["io"], f8)),
+        (_driver_event, (a["ls"], a["lf"], f8, f8)),
+        *write,
         (_filter, (a["st"], a["prm"], f8, f8, i8, f8, b1)),
         (bank_step, (*bank, f8, f8, f8, f8, f8)),
         (plane_slide, (a["prm"], a["st"], a["pst"], f8)),
@@ -336,7 +416,7 @@ def callee_signatures(arg_types: tuple[Any, ...]) -> list[tuple[Any, tuple[Any, 
         ),
         (plane_take, (a["hdr"], a["pay"], a["work"])),
         (_mono_ns, (a["ts"],)),
-        (sim_read, (a["io"], a["p"], a["s"], a["load_wave"], a["rng"], f8)),
+        *read,
         (_now, (a["ls"], a["ts"])),
         (_wait_until, (a["ls"], a["ts"], i8, a["probe"], a["ru"], a["buf"])),
     ]
