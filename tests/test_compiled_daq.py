@@ -136,12 +136,26 @@ def test_the_compile_helpers_list_covers_the_cards_tick(card: Path, tmp_path: Pa
 def test_rtloop_run_drives_the_card_with_the_compiled_tick_in_real_time(
     fake_comedi: Path, tmp_path: Path
 ) -> None:
-    """The command a lab types, on the real-time clock: the tick thread calls the library."""
+    """The command a lab types, on the real-time clock, from an empty numba cache: the run says that it
+    compiles the card's tick (after the kernels of the cold start's message), then the tick thread calls
+    the library."""
+    env = subprocess_env(fake_comedi)
+    env["NUMBA_CACHE_DIR"] = str(tmp_path / "cold")
+    env.pop("RTLOOP_JITCACHE_DIR", None)  # not this process's folder
     proc = subprocess.run(
         [sys.executable, "-m", "rtloop", "run", str(RIG), "--duration", "0.5", "--json"],
-        capture_output=True, text=True, timeout=600, cwd=tmp_path, env=subprocess_env(fake_comedi),
+        capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-2000:]
     summary = json.loads(proc.stdout)
     assert summary["tick"] == "compiled" and summary["outcome"] == "ok"
     assert summary["ticks"] > 1000 and summary["final_u_v"] == 0.0
+    lines = proc.stderr.splitlines()
+    said = [
+        i
+        for i, line in enumerate(lines)
+        if line.startswith("rtloop: compiling the tick for this rig's driver")
+    ]
+    done = [i for i, line in enumerate(lines) if line.startswith("rtloop: tick compiled in ")]
+    armed = [i for i, line in enumerate(lines) if "idle → armed" in line]
+    assert len(said) == len(done) == 1 and said[0] < done[0] < armed[0], proc.stderr

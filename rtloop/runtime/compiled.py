@@ -44,6 +44,7 @@ from __future__ import annotations
 import contextlib
 import os
 import threading
+import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
@@ -358,9 +359,33 @@ class CompiledLoop:
         """x_um and f_n of the latest tick (for the live status, from any thread)."""
         return float(self.lf[K.F_X]), float(self.lf[K.F_F])
 
-    def warm_up(self) -> None:
+    def warm_up(self, say: Callable[[str], None] | None = None) -> None:
         """Compile (or load from numba's cache) the kernel: one call on scratch copies that returns at
-        once (its first tick is an end check: max_ticks 1), and the few kernels called at events."""
+        once (its first tick is an end check: max_ticks 1), and the few kernels called at events.
+        ``say(line)``: told when the kernel itself compiles here, and when it is done (a driver's first
+        run: a cold start compiles the simulated rig's kernel before, not a DAQ card's)."""
+        from rtloop.jitcache import CompileEvents
+
+        t0 = time.monotonic()
+        compiling: list[bool] = []
+
+        def started(data: Any) -> None:
+            if say is not None and not compiling and data["dispatcher"] is run_ticks:
+                compiling.append(True)
+                say(
+                    "compiling the tick for this rig's driver (its first run only, 10-20 s, longer on a busy "
+                    "machine; cached for the next runs)"
+                )
+
+        events = CompileEvents(on_start=started)
+        try:
+            self._warm_up()
+        finally:
+            events.close()
+        if say is not None and compiling:
+            say(f"tick compiled in {time.monotonic() - t0:.1f} s")
+
+    def _warm_up(self) -> None:
         ls = self.ls.copy()
         ls[K.L_VIRTUAL], ls[K.L_MAX_TICKS], ls[K.L_ORIGIN], ls[K.L_HAS_REC] = 1, 1, 0, 1
         io = self.driver.compiled_io(scratch=True)  # type: ignore[attr-defined]

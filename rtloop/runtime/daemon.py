@@ -414,7 +414,7 @@ class Daemon(ControlParts):
             # the kernel holds every per-tick kernel: compile (or load) it, and the few called at events
             for ctrl in self.controllers.values():
                 ctrl.reset()
-            compiled.warm_up()
+            compiled.warm_up(say=self.reporter.post)
         else:
             # one step compiles (or loads from numba's cache) each controller's kernels; reset() undoes it
             for ctrl in self.controllers.values():
