@@ -303,15 +303,15 @@ def test_excite_through_the_virtual_gcs_controller(gcs: str, tmp_path: Path) -> 
         "--set",
         "loop.max_consecutive_overruns=0",
         *SINE,
-        "--duration",
-        "1.5",
     ]  # fmt: skip  (a loaded machine must not end the run on overruns)
     host, dev = tmp_path / "host.rtlrec", tmp_path / "dev.rtlrec"
-    r = run_cli("excite", GCS, *common, "--out", str(host), "--json")
+    # host-timed: 3 s, so that a stall of the VM still leaves enough ticks to fit on (a window of 0.3:1.2 s
+    # once kept 214 of its 900 here, four runs in a row over a few bad minutes)
+    r = run_cli("excite", GCS, *common, "--duration", "3", "--out", str(host), "--json")
     assert r.returncode == 0, r.stderr
     o = one_json(r)
     assert o["device"].startswith("rtloop, virtual GCS") and o["timing"] == "host" and o["samples"] > 100
-    r = run_cli("excite", GCS, *common, "--device-timed", "--out", str(dev), "--json")
+    r = run_cli("excite", GCS, *common, "--duration", "1.5", "--device-timed", "--out", str(dev), "--json")
     assert r.returncode == 0, r.stderr
     o = one_json(r)
     info = o["device_timing"]
@@ -326,11 +326,11 @@ def test_excite_through_the_virtual_gcs_controller(gcs: str, tmp_path: Path) -> 
     assert rec.n_ticks == o["samples"] and rec.header["period_s"] == pytest.approx(o["period_s"])
     u, x = rec.columns["u_v"], rec.columns["x_um"]
     assert u[-1] == 0.0 and np.corrcoef(u[:-20], x[20:])[0, 1] > 0.95
-    for path in (host, dev):
+    for path, fit, score in ((host, "0.3:2.7", "2.7:3.0"), (dev, "0.3:1.2", "1.2:1.5")):
         model = tmp_path / f"{path.stem}.json"
-        r = run_cli("identify", str(path), "--window", "0.3:1.2", "--out", str(model), "--json")
+        r = run_cli("identify", str(path), "--window", fit, "--out", str(model), "--json")
         assert r.returncode == 0, r.stderr
-        r = run_cli("evaluate", str(model), str(path), "--window", "1.2:1.5", "--json")
+        r = run_cli("evaluate", str(model), str(path), "--window", score, "--json")
         assert r.returncode == 0, r.stderr
 
 
