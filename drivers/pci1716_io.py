@@ -34,12 +34,11 @@ def ao_code(
 # The card as the compiled tick sees it (``rtloop.runtime.daq_io``, from :meth:`Pci1716Driver.compiled_io`).
 # int64 array ``ci``: the comedi handle, the addresses of comedi_data_read and comedi_data_write, "dry"
 # (a scratch copy that compiles the kernels and calls nothing), the AI reference, whether there is a load
-# cell; per channel (AO, AI x, AI F) subdevice, channel, range index, maxdata; which call failed; the
-# last AO code.
+# cell; per channel (AO, AI x, AI F) subdevice, channel, range index, maxdata; which call failed.
 (CI_DEV, CI_READ_FN, CI_WRITE_FN, CI_DRY, CI_AREF, CI_HAS_F) = range(6)
 CI_AO, CI_AX, CI_AF = 6, 10, 14  # + 0 subdevice, + 1 channel, + 2 range index, + 3 maxdata
-CI_FAILED, CI_CODE = 18, 19
-N_CI = 20
+CI_FAILED = 18
+N_CI = 19
 # float64 array ``cf``: per channel the range [min, max] (V at the card), the amplifier's gain, the stack
 # voltage limits, the sensors' scalings and offsets, the stack voltage the last code stands for
 CF_AO, CF_AX, CF_AF = 0, 2, 4  # + 0 min, + 1 max

@@ -233,7 +233,8 @@ def run_ticks(
 
     ``io, p, s, load_wave, rng``: the driver's arrays. The simulated plant's (``SimIO.args``), or, with
     ``p`` None, the DAQ card's (``DaqIO.args``: its floats, None, its ints, the sample buffer, None);
-    numba prunes the other driver's branch, so each has its own specialisation. A card call that fails
+    :func:`driver_read` and :func:`driver_write` pick that driver's kernels by the type of ``p``, so each
+    driver has its own specialisation, with nothing of the other's in it. A card call that fails
     returns ``E_DRIVER`` from that tick, before anything of it is recorded."""
     period = ls[L_PERIOD]
     origin = ls[L_ORIGIN]

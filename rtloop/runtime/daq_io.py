@@ -39,7 +39,6 @@ from drivers.pci1716_io import (
     CI_AO,
     CI_AREF,
     CI_AX,
-    CI_CODE,
     CI_DEV,
     CI_DRY,
     CI_FAILED,
@@ -146,6 +145,5 @@ def daq_write(cf: Any, ci: Any, u: float) -> int:
         if rc < 0:
             ci[CI_FAILED] = FAILED_WRITE
             return -1
-    ci[CI_CODE] = code
     cf[CF_U_WRITTEN] = code_to_phys(code, cf[CF_AO], cf[CF_AO + 1], maxdata, False) * gain
     return 0
