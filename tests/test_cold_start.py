@@ -182,3 +182,62 @@ def test_a_compile_helper_that_fails_costs_only_time(
         helper = _default_rig_helper()
         helper.wait_python_half(30)
         assert helper.close() == 0
+
+
+@pytest.fixture(scope="module")
+def sim_tick_types() -> tuple[Any, ...]:
+    """The default rig's compiled tick's argument types (numba types), from a run in this process. Module
+    scope: before :func:`helper_cache` points numba at the helper's empty folder, which this process's
+    compiles would fill too."""
+    from rtloop.app.run import run_rig
+    from rtloop.config import embedded_rig, load_rig
+    from rtloop.runtime.compiled_tick import run_ticks
+    from tests.test_compiled_loop import VIRTUAL
+
+    summary, _ = run_rig(load_rig(embedded_rig(), [*VIRTUAL, "loop.tick='auto'"]), None, quiet=True)
+    assert summary["tick"] == "compiled"
+    return tuple(run_ticks.signatures[0])
+
+
+def test_a_helper_given_the_ticks_types_at_once_compiles_its_callees_from_the_far_end(
+    sim_tick_types: tuple[Any, ...], helper_cache: Path
+) -> None:
+    """Step 2 alone (a DAQ card's first run: :class:`rtloop.app.compile_helper.TickCompileHelp`), with the
+    tick's types sent at once, while the helper still imports numba."""
+    from rtloop.app.compile_helper import CompileHelper
+
+    helper = CompileHelper(None)
+    helper.send_tick_types(sim_tick_types)
+
+    def saved() -> set[str]:
+        return {p.name.split("-")[0] for p in helper_cache.rglob("*.nbi")}
+
+    deadline = time.monotonic() + 120
+    # the tick's last call and the kernels it calls: the first the helper compiles
+    while not {"jitter._observe", "jitter._record"} <= saved():
+        assert time.monotonic() < deadline and helper.proc is not None and helper.proc.poll() is None, saved()
+        time.sleep(0.1)
+    assert helper.close() >= 2
+    assert "compiled_tick.run_ticks" not in saved()  # the tick is the run's half
+    assert _helpers_using(helper_cache) == []
+
+
+def test_the_helpers_reader_hands_over_each_message_as_its_bytes() -> None:
+    """Unpickled by the helper's main thread, not its reader (see ``read_messages``): a message that is no
+    pickle at all arrives as it was sent, in order; the stream's end, even inside a message, ends it."""
+    import io
+    import pickle
+    import queue
+
+    from rtloop.app.compile_helper import _HEAD, read_messages
+
+    def framed(body: bytes) -> bytes:
+        return _HEAD.pack(len(body)) + body
+
+    first, second = b"not a pickle", pickle.dumps(("types", 3))
+    for tail in (b"", framed(b"cut short")[:-1], b"\x01"):
+        into: queue.Queue[bytes] = queue.Queue()
+        read_messages(io.BytesIO(framed(first) + framed(second) + framed(b"") + tail), into)
+        got = [into.get_nowait() for _ in range(into.qsize())]
+        assert got == [first, second, b""]
+        assert pickle.loads(got[1]) == ("types", 3)

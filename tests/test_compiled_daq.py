@@ -7,6 +7,8 @@ card emulator (a Python back-end) keeps the Python loop and says why."""
 from __future__ import annotations
 
 import json
+import os
+import re
 import subprocess
 import sys
 import tomllib
@@ -20,6 +22,7 @@ from rtloop.app.run import run_rig
 from rtloop.config import embedded_rig, load_rig
 from rtloop.telemetry.recording import read_recording
 from tests.fake_comedi_lib import subprocess_env
+from tests.test_cold_start import _helpers_using
 from tests.test_compiled_loop import VIRTUAL, _same_run
 
 RIG = embedded_rig("rig-pci1716.toml")  # 5 kHz, PID on the card (backend "comedi")
@@ -137,8 +140,8 @@ def test_rtloop_run_drives_the_card_with_the_compiled_tick_in_real_time(
     fake_comedi: Path, tmp_path: Path
 ) -> None:
     """The command a lab types, on the real-time clock, from an empty numba cache: the run says that it
-    compiles the card's tick (after the kernels of the cold start's message), then the tick thread calls
-    the library."""
+    compiles the card's tick (after the kernels of the cold start's message), with a second process on a
+    machine of two CPUs or more, then the tick thread calls the library."""
     env = subprocess_env(fake_comedi)
     env["NUMBA_CACHE_DIR"] = str(tmp_path / "cold")
     env.pop("RTLOOP_JITCACHE_DIR", None)  # not this process's folder
@@ -159,3 +162,10 @@ def test_rtloop_run_drives_the_card_with_the_compiled_tick_in_real_time(
     done = [i for i, line in enumerate(lines) if line.startswith("rtloop: tick compiled in ")]
     armed = [i for i, line in enumerate(lines) if "idle → armed" in line]
     assert len(said) == len(done) == 1 and said[0] < done[0] < armed[0], proc.stderr
+    helped = re.fullmatch(
+        r"rtloop: tick compiled in [\d.]+ s(, \d+ kernels of it in a second process)?", lines[done[0]]
+    )
+    assert helped is not None, lines[done[0]]
+    if len(os.sched_getaffinity(0)) > 1:
+        assert helped.group(1), lines[done[0]]
+        assert _helpers_using(tmp_path / "cold") == []  # it left with the compile

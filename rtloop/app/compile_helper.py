@@ -10,11 +10,15 @@ by the other is loaded, not compiled again):
    call backwards (:func:`~rtloop.runtime.compiled_tick.callee_signatures`) while numba, in the run,
    compiles them from the first call on.
 
+A rig whose tick the daemon compiles (a DAQ card's: no scratch run before the daemon opens the card) gets
+step 2 alone, from :class:`TickCompileHelp`, started when numba starts compiling the tick.
+
 It only speeds things up: the run still calls every kernel itself afterwards (a load when the helper got
 there first), so a helper that fails, is slow or is missing changes nothing but the time. It reads
-pickles on stdin, first ``(rig, live)`` then the tick's argument types, and leaves as soon as stdin closes
-(the run is done compiling, or died), whatever it is doing; on stdout it writes how many kernels it has
-compiled, a line after step 1 and one after each kernel of step 2.
+pickles on stdin (each after its length: :data:`_HEAD`), first ``(rig, live)`` (None: no step 1) then the
+tick's argument types, and leaves as soon as stdin closes (the run is done compiling, or died), whatever it
+is doing; on stdout it writes how many kernels it has compiled, a line after step 1 and one after each
+kernel of step 2.
 
     python -m rtloop.app.compile_helper < pickles
 """
@@ -26,22 +30,27 @@ import os
 import pickle
 import queue
 import select
+import struct
 import subprocess
 import sys
 import threading
 import time
 from collections.abc import Iterator
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, BinaryIO
 
 if TYPE_CHECKING:
     from rtloop.config import Rig
 
 
+_HEAD = struct.Struct("<Q")
+"""A message's head on the helper's stdin: the length of the pickle that follows (bytes)."""
+
+
 class CompileHelper:
     """The run's side: the helper process, started with the rig (``live``: every controller the rig may
-    switch to, as :func:`rtloop.app.run.warm_kernels` builds them)."""
+    switch to, as :func:`rtloop.app.run.warm_kernels` builds them), or None for step 2 alone."""
 
-    def __init__(self, rig: Rig, live: bool) -> None:
+    def __init__(self, rig: Rig | None, live: bool = False) -> None:
         self.count = 0  # the last count the helper wrote
         self._out = b""
         self.proc: subprocess.Popen[bytes] | None = None
@@ -57,12 +66,13 @@ class CompileHelper:
             )
         except OSError:
             return  # no helper (no interpreter to start, no process to spare): the run compiles alone
-        self._send((rig, live))
+        self._send(None if rig is None else (rig, live))
 
     def _send(self, obj: Any) -> None:
         try:
             assert self.proc is not None and self.proc.stdin is not None
-            pickle.dump(obj, self.proc.stdin)
+            body = pickle.dumps(obj)
+            self.proc.stdin.write(_HEAD.pack(len(body)) + body)
             self.proc.stdin.flush()
         except (OSError, ValueError, pickle.PicklingError):
             pass  # gone (or never started): nothing to hand over; close() tidies up
@@ -79,13 +89,17 @@ class CompileHelper:
             nonlocal sent
             if not sent and data.get("dispatcher") is tick:
                 sent = True
-                self._send(tuple(data["args"]))
+                self.send_tick_types(tuple(data["args"]))
 
         events = CompileEvents(on_start=started)
         try:
             yield
         finally:
             events.close()
+
+    def send_tick_types(self, arg_types: tuple[Any, ...]) -> None:
+        """Hand the helper the tick's argument types (numba types): step 2 starts."""
+        self._send(arg_types)
 
     def _read(self, timeout_s: float) -> bool:
         """Take what the helper wrote within ``timeout_s``; False at its end of output."""
@@ -129,13 +143,57 @@ class CompileHelper:
         return self.count
 
 
-def _messages(into: queue.Queue[Any]) -> None:
-    """The reader thread: each pickle on stdin into ``into``; when the run closes the pipe, or dies, leave
-    at once. numba holds no lock across processes, and a cache file is written to a temporary name and
-    renamed, so leaving mid-compile leaves nothing half written."""
+class TickCompileHelp:
+    """Within (``with TickCompileHelp(tick):``): the first time numba starts compiling the dispatcher
+    ``tick`` in this process (a cache miss), a :class:`CompileHelper` starts and compiles the tick's
+    callees from the far end (step 2 alone), until the end of the block. On one CPU, or with the tick in
+    numba's cache, no helper starts. :attr:`count`: how many kernels it compiled, once the block is done."""
+
+    def __init__(self, tick: Any) -> None:
+        self.tick = tick
+        self.count = 0
+        self.helper: CompileHelper | None = None
+        self._events: Any = None
+
+    def _started(self, data: Any) -> None:
+        if self.helper is None and data.get("dispatcher") is self.tick and len(os.sched_getaffinity(0)) > 1:
+            self.helper = CompileHelper(None)
+            self.helper.send_tick_types(tuple(data["args"]))
+
+    def __enter__(self) -> TickCompileHelp:
+        from rtloop.jitcache import CompileEvents
+
+        self._events = CompileEvents(on_start=self._started)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._events.close()
+        if self.helper is not None:
+            self.count = self.helper.close()
+
+
+def read_messages(stream: BinaryIO, into: queue.Queue[bytes]) -> None:
+    """Each message's pickle on ``stream`` into ``into``, as bytes, until the stream ends (or ends inside
+    a message). The bytes, not the objects: this runs in the helper's reader thread, and unpickling
+    imports (numba's types); an import there while the main thread imports numba met numba's modules half
+    initialised, and the helper left having compiled nothing."""
     with contextlib.suppress(Exception):
         while True:
-            into.put(pickle.load(sys.stdin.buffer))
+            head = stream.read(_HEAD.size)
+            if len(head) < _HEAD.size:
+                return
+            (n,) = _HEAD.unpack(head)
+            body = stream.read(n)
+            if len(body) < n:
+                return
+            into.put(body)
+
+
+def _messages(into: queue.Queue[bytes]) -> None:
+    """The reader thread: :func:`read_messages` from stdin; when the run closes the pipe, or dies, leave at
+    once. numba holds no lock across processes, and a cache file is written to a temporary name and
+    renamed, so leaving mid-compile leaves nothing half written."""
+    read_messages(sys.stdin.buffer, into)
     os._exit(0)
 
 
@@ -143,9 +201,9 @@ def main() -> int:
     from rtloop import jitcache
 
     jitcache.configure()  # a no-op when the run chose the folder (it did): the same cache
-    messages: queue.Queue[Any] = queue.Queue()
+    messages: queue.Queue[bytes] = queue.Queue()
     threading.Thread(target=_messages, args=(messages,), name="rtloop-helper-stdin", daemon=True).start()
-    rig, live = messages.get()
+    first = pickle.loads(messages.get())
     from rtloop.app.run import skip_numba_blas_probe, warm_python_kernels
     from rtloop.jitcache import CompileCount
 
@@ -156,11 +214,12 @@ def main() -> int:
         sys.stdout.write(f"{counted.count}\n")
         sys.stdout.flush()
 
-    warm_python_kernels(rig, live)
+    if first is not None:
+        warm_python_kernels(*first)
     tell()
     from rtloop.runtime.compiled_tick import callee_signatures
 
-    for dispatcher, sig in callee_signatures(messages.get()):
+    for dispatcher, sig in callee_signatures(pickle.loads(messages.get())):
         dispatcher.compile(sig)  # a load when the run saved it first
         tell()
     messages.get()  # nothing more comes: wait for the run to close the pipe

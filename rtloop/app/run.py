@@ -376,4 +376,12 @@ def run_rig(
             control=control,
             wait_start=wait_start,
             on_listen=on_listen,
+            tick_help=None if quiet else _tick_help,
         ).run()
+
+
+def _tick_help(tick: Any) -> Any:
+    """A second process for a compile of the tick in the daemon (a DAQ card's first run)."""
+    from rtloop.app.compile_helper import TickCompileHelp
+
+    return TickCompileHelp(tick)

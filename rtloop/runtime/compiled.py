@@ -359,11 +359,16 @@ class CompiledLoop:
         """x_um and f_n of the latest tick (for the live status, from any thread)."""
         return float(self.lf[K.F_X]), float(self.lf[K.F_F])
 
-    def warm_up(self, say: Callable[[str], None] | None = None) -> None:
+    def warm_up(
+        self, say: Callable[[str], None] | None = None, tick_help: Callable[[Any], Any] | None = None
+    ) -> None:
         """Compile (or load from numba's cache) the kernel: one call on scratch copies that returns at
         once (its first tick is an end check: max_ticks 1), and the few kernels called at events.
         ``say(line)``: told when the kernel itself compiles here, and when it is done (a driver's first
-        run: a cold start compiles the simulated rig's kernel before, not a DAQ card's)."""
+        run: a cold start compiles the simulated rig's kernel before, not a DAQ card's).
+        ``tick_help(run_ticks)``: a context within which that compile gets a second process, whose
+        ``count`` afterwards says how many kernels it compiled
+        (:class:`rtloop.app.compile_helper.TickCompileHelp`)."""
         from rtloop.jitcache import CompileEvents
 
         t0 = time.monotonic()
@@ -378,12 +383,16 @@ class CompiledLoop:
                 )
 
         events = CompileEvents(on_start=started)
+        helped = tick_help(run_ticks) if tick_help is not None else None
         try:
-            self._warm_up()
+            with helped if helped is not None else contextlib.nullcontext():
+                self._warm_up()
         finally:
             events.close()
         if say is not None and compiling:
-            say(f"tick compiled in {time.monotonic() - t0:.1f} s")
+            n = helped.count if helped is not None else 0
+            also = f", {n} kernels of it in a second process" if n else ""
+            say(f"tick compiled in {time.monotonic() - t0:.1f} s{also}")
 
     def _warm_up(self) -> None:
         ls = self.ls.copy()

@@ -206,7 +206,9 @@ class Daemon(ControlParts):
     :class:`rtloop.control.openloop.VoltageFeedthrough`); ``on_open(driver)`` is called once the driver
     is open and in its safe state, before the loop arms (a device announcing that it serves).
     ``controller_name`` replaces ``controller.kind`` in the header and the summary (``"open loop"`` for
-    an excitation) and ``meta`` adds to the recording header's ``meta``.
+    an excitation) and ``meta`` adds to the recording header's ``meta``. ``tick_help(tick)``: a context
+    within which a compile of the compiled tick's dispatcher ``tick`` gets a second process
+    (:class:`rtloop.app.compile_helper.TickCompileHelp`; None: none).
     """
 
     def __init__(
@@ -230,8 +232,10 @@ class Daemon(ControlParts):
         on_listen: Callable[[str], None] | None = None,
         stop: StopRequest | None = None,
         probe: Any = None,
+        tick_help: Callable[[Any], Any] | None = None,
     ) -> None:
         self.rig = rig
+        self.tick_help = tick_help
         self.cfg = rig.config
         self.driver = driver
         self.controller = controller
@@ -414,7 +418,7 @@ class Daemon(ControlParts):
             # the kernel holds every per-tick kernel: compile (or load) it, and the few called at events
             for ctrl in self.controllers.values():
                 ctrl.reset()
-            compiled.warm_up(say=self.reporter.post)
+            compiled.warm_up(say=self.reporter.post, tick_help=self.tick_help)
         else:
             # one step compiles (or loads from numba's cache) each controller's kernels; reset() undoes it
             for ctrl in self.controllers.values():
