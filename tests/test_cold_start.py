@@ -241,3 +241,20 @@ def test_the_helpers_reader_hands_over_each_message_as_its_bytes() -> None:
         got = [into.get_nowait() for _ in range(into.qsize())]
         assert got == [first, second, b""]
         assert pickle.loads(got[1]) == ("types", 3)
+
+
+def test_a_tick_helper_whose_types_do_not_pickle_costs_only_time(helper_cache: Path) -> None:
+    """:class:`rtloop.app.compile_helper.TickCompileHelp` acts inside numba's compile event, where an
+    exception would fail the run's compile: types that cannot be handed over leave a helper with nothing
+    to do, and the block ends with nothing compiled there."""
+    import threading as th
+
+    from rtloop.app.compile_helper import TickCompileHelp
+
+    tick = object()
+    with TickCompileHelp(tick) as helped:
+        helped._started({"dispatcher": object(), "args": []})  # another kernel: no helper
+        assert helped.helper is None
+        helped._started({"dispatcher": tick, "args": [th.Lock()]})  # no pickle for a lock
+    assert helped.count == 0
+    assert _helpers_using(helper_cache) == []

@@ -74,8 +74,10 @@ class CompileHelper:
             body = pickle.dumps(obj)
             self.proc.stdin.write(_HEAD.pack(len(body)) + body)
             self.proc.stdin.flush()
-        except (OSError, ValueError, pickle.PicklingError):
-            pass  # gone (or never started): nothing to hand over; close() tidies up
+        except Exception:
+            # gone (or never started), or the types do not pickle: nothing to hand over, close() tidies
+            # up. This runs inside numba's compile event too, where an exception would fail the compile
+            pass
 
     @contextlib.contextmanager
     def sending_tick_types(self, tick: Any) -> Iterator[None]:
