@@ -351,6 +351,7 @@ def run_rig(
     live = control is not None and control.kind != "off"
     with contextlib.nullcontext() if quiet else stop_on_signals(early):
         lean_cache_loads()
+        from rtloop.app.compile_helper import TickCompileHelp
         from rtloop.runtime.daemon import Daemon  # after the rig file is known good: numba
         from rtloop.runtime.loop import StopRequest
 
@@ -376,12 +377,5 @@ def run_rig(
             control=control,
             wait_start=wait_start,
             on_listen=on_listen,
-            tick_help=None if quiet else _tick_help,
+            tick_help=None if quiet else TickCompileHelp,  # a DAQ card's tick compiles in the daemon
         ).run()
-
-
-def _tick_help(tick: Any) -> Any:
-    """A second process for a compile of the tick in the daemon (a DAQ card's first run)."""
-    from rtloop.app.compile_helper import TickCompileHelp
-
-    return TickCompileHelp(tick)
