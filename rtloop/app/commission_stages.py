@@ -81,18 +81,14 @@ class Context:
 def _run_through_device(ctx: Context, rig: Rig, record: Path) -> dict[str, Any]:
     """One closed-loop run of ``rig`` on its device through the daemon, which handles SIGINT/SIGTERM (a ramp
     to ``safe_v``); Interrupted / Faulted on exit 130 / 3."""
-    from rtloop.app.compile_helper import TickCompileHelp
+    from rtloop.app.compile_helper import TickCompileHelp  # a DAQ card's first run compiles its tick here
     from rtloop.app.wiring import build_clock, build_controller, build_driver
     from rtloop.runtime.daemon import Daemon
 
-    clock = build_clock(rig)
-    driver = build_driver(rig, clock)
-    controller = build_controller(rig)
-    # a DAQ card's first run compiles its tick in the daemon: with a second process
-    daemon = Daemon(
-        rig, driver, controller, clock, record_path=record, stream=None, tick_help=TickCompileHelp
-    )
-    summary, code = daemon.run()
+    driver = build_driver(rig, clock := build_clock(rig))
+    summary, code = Daemon(
+        rig, driver, build_controller(rig), clock, record_path=record, stream=None, tick_help=TickCompileHelp
+    ).run()
     if code == EXIT_INTERRUPTED:
         raise Interrupted(f"interrupted; output at safe_v = {summary.get('final_u_v')} V")
     if code == EXIT_FAULT:
