@@ -35,7 +35,6 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any, BinaryIO
 
 if TYPE_CHECKING:
@@ -78,26 +77,6 @@ class CompileHelper:
             # gone (or never started), or the types do not pickle: nothing to hand over, close() tidies
             # up. This runs inside numba's compile event too, where an exception would fail the compile
             pass
-
-    @contextlib.contextmanager
-    def sending_tick_types(self, tick: Any) -> Iterator[None]:
-        """Within: the first time numba starts compiling the dispatcher ``tick``, send the helper the
-        argument types (step 2 of the module docstring)."""
-        from rtloop.jitcache import CompileEvents
-
-        sent = False
-
-        def started(data: Any) -> None:
-            nonlocal sent
-            if not sent and data.get("dispatcher") is tick:
-                sent = True
-                self.send_tick_types(tuple(data["args"]))
-
-        events = CompileEvents(on_start=started)
-        try:
-            yield
-        finally:
-            events.close()
 
     def send_tick_types(self, arg_types: tuple[Any, ...]) -> None:
         """Hand the helper the tick's argument types (numba types): step 2 starts."""
@@ -146,20 +125,26 @@ class CompileHelper:
 
 
 class TickCompileHelp:
-    """Within (``with TickCompileHelp(tick):``): the first time numba starts compiling the dispatcher
-    ``tick`` in this process (a cache miss), a :class:`CompileHelper` starts and compiles the tick's
-    callees from the far end (step 2 alone), until the end of the block. On one CPU, or with the tick in
-    numba's cache, no helper starts. :attr:`count`: how many kernels it compiled, once the block is done."""
+    """Within (``with TickCompileHelp(tick, helper):``): the first time numba starts compiling the
+    dispatcher ``tick`` in this process (a cache miss), ``helper`` gets the tick's argument types (step 2
+    of the module docstring). Without a ``helper``, one starts then for step 2 alone (not on one CPU) and
+    is closed at the end of the block; :attr:`count` then says how many kernels it compiled."""
 
-    def __init__(self, tick: Any) -> None:
+    def __init__(self, tick: Any, helper: CompileHelper | None = None) -> None:
         self.tick = tick
         self.count = 0
-        self.helper: CompileHelper | None = None
+        self.helper = helper
+        self._own = helper is None
+        self._sent = False
         self._events: Any = None
 
     def _started(self, data: Any) -> None:
-        if self.helper is None and data.get("dispatcher") is self.tick and len(os.sched_getaffinity(0)) > 1:
+        if self._sent or data.get("dispatcher") is not self.tick:
+            return
+        self._sent = True
+        if self.helper is None and len(os.sched_getaffinity(0)) > 1:
             self.helper = CompileHelper(None)
+        if self.helper is not None:
             self.helper.send_tick_types(tuple(data["args"]))
 
     def __enter__(self) -> TickCompileHelp:
@@ -170,7 +155,7 @@ class TickCompileHelp:
 
     def __exit__(self, *exc: object) -> None:
         self._events.close()
-        if self.helper is not None:
+        if self._own and self.helper is not None:
             self.count = self.helper.close()
 
 

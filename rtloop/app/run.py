@@ -195,7 +195,7 @@ def warm_kernels(
     in_process = rig.config.driver.kind == "sim"
     second = None
     if scratch_run and helper and in_process and len(os.sched_getaffinity(0)) > 1:  # one CPU: no gain
-        from rtloop.app.compile_helper import CompileHelper
+        from rtloop.app.compile_helper import CompileHelper, TickCompileHelp
 
         second = CompileHelper(rig, live)  # first: it starts while this process builds the controllers
     try:
@@ -210,7 +210,7 @@ def warm_kernels(
         else:
             from rtloop.runtime.compiled import run_ticks
 
-            with second.sending_tick_types(run_ticks):
+            with TickCompileHelp(run_ticks, second):
                 _scratch_run(rig)
             second.wait_python_half(HELPER_WAIT_S)
             helped = second.close()
